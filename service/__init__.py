@@ -1,0 +1,1 @@
+"""The planshift HTTP service (FastAPI).  ``service.main.create_app`` / ``service.main.serve``."""

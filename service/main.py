@@ -1,0 +1,122 @@
+"""The application factory and the server entry point.
+
+``create_app(settings)`` builds the FastAPI app: middleware (request id + metrics, body limit),
+problem+json handlers, and one router per resource, with the API key required on /v1 when one is
+configured.  ``serve(host, port, data_dir)`` runs it under uvicorn (``planshift serve`` calls it).
+"""
+from __future__ import annotations
+
+import logging.config
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import Depends, FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from planshift import __version__
+from service import logs, problems
+from service.core import Core
+from service.deps import require_api_key
+from service.limits import BodyLimitMiddleware
+from service.metrics import Metrics, RequestMiddleware
+from service.routers import health, jobs, models, plans, rollouts
+from service.settings import Settings, get_settings
+
+log = logging.getLogger("planshift.service")
+
+DESCRIPTION = """Learn hierarchical planning spaces from motion, then plan through mode transitions.
+
+Learning runs as a job: `POST /v1/models` answers 202 with a `job_id` to poll at `GET /v1/jobs/{job_id}`.
+Every error is `application/problem+json` (RFC 9457) with a sentence in `detail`.
+"""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        core = Core(settings)
+        app.state.core = core
+        log.info("service started", extra={"data_dir": str(settings.data_dir), "auth": settings.api_key is not None,
+                                           "max_concurrent_jobs": settings.max_concurrent_jobs,
+                                           "recovered": core.store.recovered})
+        try:
+            yield
+        finally:
+            core.close()
+            log.info("service stopped")
+
+    app = FastAPI(title="planshift", version=__version__, description=DESCRIPTION, lifespan=lifespan,
+                  generate_unique_id_function=lambda route: route.name)
+    app.state.metrics = Metrics()
+    app.dependency_overrides[get_settings] = lambda: settings
+    problems.install(app)
+
+    auth = [Depends(require_api_key)] if settings.api_key is not None else []
+    app.include_router(health.router)
+    for r in (models.router, jobs.router, plans.router, rollouts.router):
+        app.include_router(r, dependencies=auth)
+    app.state.route_table = [
+        (route.path_regex, route.methods)
+        for r in (health.router, models.router, jobs.router, plans.router, rollouts.router)
+        for route in r.routes
+        if getattr(route, "methods", None)
+    ]
+
+    # outermost first: every response (even a 413) gets a request id and is measured
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestMiddleware, metrics=app.state.metrics)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(problems.openapi_components())
+            apply_limits(schema, settings)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app
+
+
+def apply_limits(schema: dict[str, Any], settings: Settings) -> None:
+    """Write the configured limits into the OpenAPI schema, so that it states what the service accepts.
+
+    The request models carry hard ceilings; an operator's tighter limits (PLANSHIFT_MAX_*) are checked
+    by the routers and published here.
+    """
+    comps = schema["components"]["schemas"]
+
+    def cap(obj: dict[str, Any], limit: int, key: str = "maximum") -> None:
+        for alt in obj.get("anyOf", [obj]):
+            if alt.get("type") in ("integer", "array"):
+                alt[key] = min(alt.get(key, limit), limit)
+
+    budget = comps.get("Budget", {}).get("properties", {})
+    for name, prop in budget.items():
+        cap(prop, settings.max_babble_steps if name == "babble_steps" else settings.max_explore_steps)
+    if "RolloutCreate" in comps:
+        cap(comps["RolloutCreate"]["properties"]["max_steps"], settings.max_rollout_steps)
+    if "Arm" in comps:
+        cap(comps["Arm"]["properties"]["links"], settings.max_joints, "maxItems")
+    if "Scene" in comps:
+        cap(comps["Scene"]["properties"]["objects"], settings.max_objects, "maxItems")
+
+
+def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None = None, **overrides: Any) -> None:
+    """Run the service under uvicorn until interrupted (one process: the job runner lives in it)."""
+    import uvicorn
+
+    values = dict(overrides)
+    if data_dir is not None:
+        values["data_dir"] = Path(data_dir)
+    settings = Settings(**values)
+    log_config = logs.config(settings.log_level, settings.log_format)
+    logging.config.dictConfig(log_config)
+    uvicorn.run(
+        create_app(settings), host=host, port=port, log_config=log_config, access_log=False,
+        timeout_graceful_shutdown=10, server_header=False,
+    )
