@@ -1,0 +1,75 @@
+"""Getting the hand to a boundary point from the right side (ours; the paper is silent).
+
+Alg. II (b) sends the hand straight to a via point z_ij(s).  A straight line
+from the far side of an object runs through it and pushes it the wrong way.
+What the model knows about where the hand cannot go is the object's
+boundary: the curves and observed contacts of the current bin (moved to the
+object's present position with the learned mapping) enclose it.  So:
+
+* the via point is approached from outside, along its normal (∇F points to
+  the lower mode): a *staging* point p + d·n first, then p;
+* if the segment to the staging point passes through the disc that bounds
+  the object's curves (inflated by a margin), the hand detours through a
+  waypoint beside that disc — on the side with the shorter path among the
+  waypoints lying in the hand's reachable region R (III.30).
+
+Contact choice: the push moves the pusher along the mapping's direction J;
+a contact whose normal is parallel to J pushes straight, one at a corner
+slips.  :func:`contact_quality` scores that.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and radius of a disc enclosing every observed contact, moved to the object's position."""
+    pts = b.contacts_now(y[b.pushed_cols], model.maps[b.pushed])
+    lo, hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
+    c = 0.5 * (lo + hi)  # the faces' midpoint: one face usually holds most contacts
+    return c, float(np.max(np.linalg.norm(np.clip(pts, lo, hi) - c, axis=1)))
+
+
+def _segment_hits(a, b, c, r) -> bool:
+    ab = b - a
+    t = np.clip(np.dot(c - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + t * ab - c)) < r
+
+
+def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, float], *, margin: float = 0.08) -> list[np.ndarray]:
+    """Waypoints from ``hand`` to ``staging`` that keep outside the object's disc."""
+    c, r = disc
+    r_out = r + margin
+    core = 0.85 * r  # the curves run a hand radius outside the object: its core is inside them
+    if not _segment_hits(hand, staging, c, core):
+        return [staging]
+    hand_reach = _hand_reach_points(model)
+    best = None
+    for ang in np.linspace(0, 2 * np.pi, 24, endpoint=False):
+        w = c + r_out * np.array([np.cos(ang), np.sin(ang)])
+        if _segment_hits(hand, w, c, core) or _segment_hits(w, staging, c, core):
+            continue
+        if hand_reach is not None and np.min(np.linalg.norm(hand_reach - w, axis=1)) > 2 * model.settings.reach_radius:
+            continue  # never observed the hand there: outside R
+        length = float(np.linalg.norm(w - hand) + np.linalg.norm(staging - w))
+        if best is None or length < best[0]:
+            best = (length, w)
+    if best is None:  # two waypoints: go out radially first, then around
+        out = c + r_out * (hand - c) / (np.linalg.norm(hand - c) + 1e-12)
+        return [out, staging]
+    return [best[1], staging]
+
+
+def _hand_reach_points(model):
+    cells = list(model.reach.cells_of((model.tip_mode(0),)))
+    if cells:
+        return cells[0][1]
+    data = model.discovery.mode_data(model.tip_mode(0))["y"]
+    return data[:, model.groups[0]] if len(data) else None
+
+
+def contact_quality(model, b, point: np.ndarray, normal: np.ndarray, y: np.ndarray) -> float:
+    """|cos| between the contact normal and the direction the pusher moves when pushing (1 = straight push)."""
+    tip = b.pushed
+    probe = model.maps[tip].dlower(point, y[b.pushed_cols], np.ones(len(b.pushed_cols)))
+    return float(abs(probe @ normal) / (np.linalg.norm(probe) + 1e-12))

@@ -1,0 +1,167 @@
+"""Exploration of the modes above the hand's (paper III-F; IV steps 3 and 5).
+
+Each episode the explorer makes a transition into the mode it explores and
+then moves randomly inside it with mode keeping (Algorithm I):
+
+* *approach* — pick a point z_ij(s) on a random component of the boundary
+  curve of the current bin (away from the curve's ends, where contact is
+  fragile), go first to a point just outside it along the outward normal
+  (∇F points to the lower mode), then onto it;
+* *push* — a random displacement of the tip group with a persistent direction
+  (the direction the contact can push, found from the mapping and the
+  normal), mapped down the chain with III.11 and kept in the mode.
+
+When the mode is lost (contact slipped, the arm reached its limit) the
+explorer approaches again.  In step 5 (``deepest=True``) it also pushes
+through the boundary above into the next mode, and explores there.
+Every observation goes to the online mode discovery, so a group first moved
+here (usually the disc) is found here.  Returns the mode-keeping statistics.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from planshift.approach import contact_quality, object_disc, route
+from planshift.errors import PlanshiftError
+from planshift.reach import bin_centre
+from planshift.motion import ChainMotion
+
+STAGING = 0.05  # distance of the staging point outside the via point, along the normal
+
+
+class Explorer:
+    def __init__(self, world, model, discovery, rng: np.random.Generator) -> None:
+        self.world, self.model, self.disc, self.rng = world, model, discovery, rng
+        self.motion = ChainMotion(model)
+
+    def run(self, steps: int, *, deepest: bool) -> dict:
+        scene = self.world.scene
+        kept = attempted = 0
+        t = 0
+        while t < steps:
+            obs = self._reset()
+            self.disc.observe(obs.y, theta=obs.theta, new_episode=True)
+            plan = None
+            for _ in range(min(scene.episode_length - 1, steps - t)):
+                m = self.model
+                if plan is None:
+                    plan = self._choose(obs.y, deepest)
+                if plan is None:
+                    dtheta = self.rng.normal(0, 0.3 * scene.max_joint_step, scene.arm.n_joints)
+                    intended = None
+                else:
+                    dtheta, intended = self._act(plan, obs)
+                prev = obs
+                obs = self.world.step(np.clip(dtheta, -scene.max_joint_step, scene.max_joint_step))
+                mode = self.disc.observe(obs.y, theta=obs.theta)
+                t += 1
+                if plan is not None and intended is not None:
+                    attempted += 1
+                    kept += int(mode == intended)
+                if plan is not None:
+                    plan = self._update(plan, prev, obs, mode)
+        return {"steps": attempted, "kept": kept, "fraction": round(kept / attempted, 4) if attempted else None}
+
+    # -- episode start -------------------------------------------------------------------
+    def _reset(self):
+        s = self.world.scene
+        lo = np.array([lim[0] for lim in s.arm.joint_limits])
+        hi = np.array([lim[1] for lim in s.arm.joint_limits])
+        p = np.array(s.arm.initial_postures[self.rng.integers(len(s.arm.initial_postures))], float)
+        p = np.clip(p + self.rng.normal(0.0, 0.1, p.shape), lo, hi)
+        qs = [o.initial if isinstance(o.initial, float) else float(self.rng.uniform(*o.initial)) for o in s.objects]
+        return self.world.reset(options={"posture": p, "objects": qs})
+
+    # -- what to do ------------------------------------------------------------------------
+    def _choose(self, y, deepest: bool):
+        """A boundary point of the first link (hand → first object) to approach."""
+        m = self.model
+        firsts = [h for h in m.pushed_by(0) if m.boundary_between(0, h) is not None and h in m.maps]
+        if not firsts:
+            return None
+        h = firsts[self.rng.integers(len(firsts))]
+        b = m.boundary_between(0, h)
+        try:
+            lab, parts = b.parts_near(y[b.pushed_cols])
+        except PlanshiftError:
+            return None
+        # aim where pushes were observed (every contact, moved to the object's position),
+        # preferring contacts that push straight; then onto the boundary curve nearby
+        seen = b.contacts_now(y[b.pushed_cols], m.maps[h])
+        if not len(seen):
+            return None
+        cands = []
+        for q in seen:
+            n = b.normal(q, y[b.pushed_cols])
+            cands.append((q, n, contact_quality(m, b, q, n, y)))
+        good = [c for c in cands if c[2] > 0.9] or sorted(cands, key=lambda c: -c[2])[:3]
+        p, n, _ = good[self.rng.integers(len(good))]
+        hand = y[m.groups[0]]
+        ways = route(m, hand, p + STAGING * n, object_disc(m, b, y))
+        return {"tip": h, "stage": "pre", "point": p, "normal": n, "boundary": b, "sign": None,
+                "deepest": deepest, "lost": 0, "stall": 0, "ways": ways, "best": np.inf, "since": 0}
+
+    def _act(self, plan, obs):
+        m, st = self.model, self.model.settings
+        y, th = obs.y, obs.theta
+        b = plan["boundary"]
+        hand = y[m.groups[0]]
+        if plan["stage"] == "pre":
+            d = plan["ways"][0] - hand
+            dist = float(np.linalg.norm(d))
+            # the route keeps clear of the object; keeping here only fights it at corners
+            r = self.motion.step(y, th, 0, d / max(dist, 1e-9) * min(st.hand_step, dist), keep=False)
+            return r.dtheta, None
+        if plan["stage"] == "touch":
+            # the learned F = 0 lies near, not on, the contact: keep moving into the face
+            # (−∇F, toward the upper mode) until the object moves
+            r = self.motion.step(y, th, 0, -0.5 * st.hand_step * plan["normal"], allow_touch=frozenset({plan["tip"]}))
+            return r.dtheta, None
+        tip = plan["tip"]
+        if plan["sign"] is None:
+            n = plan["normal"]
+            # the sign of the tip's motion that moves the pusher into the face (−n)
+            probe = m.maps[tip].dlower(hand, y[m.groups[tip]], np.ones(len(m.groups[tip])))
+            plan["sign"] = 1.0 if float(probe @ -n) >= 0 else -1.0
+        mag = st.object_step * self.rng.uniform(0.5, 1.0)
+        dy = plan["sign"] * mag * np.ones(len(m.groups[tip]))
+        allow = frozenset(m.pushed_by(tip)) if plan["deepest"] else frozenset()
+        r = self.motion.step(y, th, tip, dy, allow_touch=allow)
+        return r.dtheta, m.tip_mode(tip)
+
+    def _update(self, plan, prev, obs, mode):
+        m = self.model
+        hand = obs.y[m.groups[0]]
+        if plan["stage"] == "pre":
+            dist = float(np.linalg.norm(hand - plan["ways"][0]))
+            if dist < 0.01:
+                plan["ways"] = plan["ways"][1:]
+                plan["best"], plan["since"] = np.inf, 0
+                if not plan["ways"]:
+                    plan["stage"] = "touch"
+                return plan
+            # no progress for a while (blocked, or keeping fights the goal): choose anew
+            if dist < plan["best"] - 0.005:
+                plan["best"], plan["since"] = dist, 0
+            else:
+                plan["since"] += 1
+            return None if plan["since"] > 8 or mode not in (None, m.tip_mode(0)) else plan
+        tip_mode = m.tip_mode(plan["tip"])
+        if plan["stage"] == "touch":
+            if mode == tip_mode:
+                plan["stage"] = "push"
+            plan["travel"] = plan.get("travel", 0.0) + float(np.linalg.norm(hand - prev.y[m.groups[0]]))
+            return None if plan["travel"] > 0.12 or plan["stall"] > 5 else plan
+        # pushing: deeper mode reached → explore there; mode lost for a while → approach again
+        deeper = [h for h in m.pushed_by(plan["tip"]) if m.tip_mode(h) is not None and mode == m.tip_mode(h)]
+        if deeper and plan["deepest"] and deeper[0] in m.maps:
+            plan["tip"] = deeper[0]
+            plan["boundary"] = m.boundary_between(m.pusher_of(deeper[0]), deeper[0]) or plan["boundary"]
+            return plan
+        if mode != tip_mode and not (mode is not None and mode in [m.tip_mode(h) for h in m.pushed_by(plan["tip"])]):
+            plan["lost"] += 1
+            if plan["lost"] >= 3:
+                return None
+        else:
+            plan["lost"] = 0
+        return plan

@@ -1,0 +1,161 @@
+"""A learned boundary between neighbouring modes: its SVM and its curves per bin (III-C, III-E).
+
+For modes i ⊂ j that differ by one pushed group, x = [y(pusher); y(pushed)].
+The SVM's F separates them (F > 0: mode i).  For every discretised value of
+the pushed group (bins of width ``bin_width``, III-E "for each discretized
+y(j)"), the boundary in the pusher's space is parameterised by node curves
+z_ij(s) — one per component — or by a point when the pusher's space is 1-D.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planshift.boundary import boundary_from_arrays, boundary_stats, fit_boundary
+from planshift.errors import PlanshiftError, SolverError
+from planshift.reach import bin_centre, bin_label
+from planshift.svm import BoundarySVM
+
+
+@dataclass
+class Boundary:
+    """Boundary between mode ``lower`` and mode ``upper`` (= lower + group ``pushed``)."""
+
+    lower: int
+    upper: int
+    pusher: int
+    pushed: int
+    pusher_cols: list[int]
+    pushed_cols: list[int]
+    svm: BoundarySVM
+    f_range: float
+    bin_width: float
+    curves: dict[str, list] = field(default_factory=dict)
+    curve_errors: dict[str, str] = field(default_factory=dict)
+    contacts: dict[str, np.ndarray] = field(default_factory=dict)  # mode-j pusher positions per bin
+    contact_x: np.ndarray | None = None  # every mode-j sample x = [pusher; pushed]
+    _fc: object = None
+
+    # -- F on x = [y(pusher); y(pushed)] ---------------------------------------------
+    def x_of(self, y: np.ndarray) -> np.ndarray:
+        return np.concatenate([y[self.pusher_cols], y[self.pushed_cols]])
+
+    def F(self, x: np.ndarray) -> float:
+        return float(self.svm.decision_function(np.asarray(x, float)[None, :])[0])
+
+    def gradF(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(self.svm.gradient(np.asarray(x, float)[None, :])[0], float)
+
+    def casadi(self):
+        if self._fc is None:  # one Function object, so the curve NLP's solver cache is reused
+            self._fc = self.svm.casadi_function()
+        return self._fc
+
+    # -- curves ---------------------------------------------------------------------------
+    def fit_curves(self, X: np.ndarray, d: np.ndarray, *, n_nodes: int = 9, min_points: int = 4) -> None:
+        """Fit z_ij(s) for every bin of the pushed group that holds enough mode-j data (III.21–III.24)."""
+        nl = len(self.pusher_cols)
+        self.contact_x = X[d < 0].copy()
+        upper = X[:, nl:]
+        labels = np.array([bin_label(u, self.bin_width) for u in upper])
+        for lab in sorted(set(labels[d < 0])):
+            m = (labels == lab) & (d < 0)
+            if m.sum() < min_points:
+                continue
+            centre = bin_centre(lab, self.bin_width)
+            self.contacts[lab] = X[m, :nl].copy()
+            try:
+                parts = fit_boundary(self.casadi(), centre, X[m, :nl], n_nodes=n_nodes, f_range=self.f_range)
+            except (SolverError, PlanshiftError) as exc:
+                self.curve_errors[lab] = str(exc)
+                continue
+            if parts:
+                self.curves[lab] = parts
+
+    def parts_near(self, y_pushed: np.ndarray) -> tuple[str, list]:
+        """The curves of the bin nearest to the pushed group's value (Alg. II (b): k†)."""
+        if not self.curves:
+            raise PlanshiftError(f"boundary {self.lower}-{self.upper} has no fitted curve")
+        y_pushed = np.asarray(y_pushed, float).reshape(-1)
+        best = min(self.curves, key=lambda lab: float(np.linalg.norm(bin_centre(lab, self.bin_width) - y_pushed)))
+        return best, self.curves[best]
+
+    def transfer(self, point: np.ndarray, lab: str, y_pushed_now: np.ndarray, group_map) -> np.ndarray:
+        """Move a bin's boundary point to where the pushed group is now (ours, not the paper's).
+
+        A curve is fitted at its bin's centre; the object lies anywhere in the bin.  The
+        learned mapping says how the pusher's contact moves with the pushed group (III.11),
+        so the point is shifted by f̃(Δ) for Δ = y_now − centre instead of being used as is.
+        """
+        centre = bin_centre(lab, self.bin_width)
+        delta = np.asarray(y_pushed_now, float).reshape(-1) - centre
+        return np.asarray(point, float) + group_map.dlower(point, centre, delta)
+
+    def contacts_now(self, y_pushed_now: np.ndarray, group_map) -> np.ndarray:
+        """Every observed contact, moved to where the pushed group is now with the mapping (III.11)."""
+        if self.contact_x is None or not len(self.contact_x):
+            return np.empty((0, len(self.pusher_cols)))
+        nl = len(self.pusher_cols)
+        now = np.asarray(y_pushed_now, float).reshape(-1)
+        # a local mapping does not extrapolate far: use contacts seen within two bins
+        near = self.contact_x[np.linalg.norm(self.contact_x[:, nl:] - now, axis=1) <= 2 * self.bin_width]
+        if len(near) < 5:
+            near = self.contact_x[np.argsort(np.linalg.norm(self.contact_x[:, nl:] - now, axis=1))[:5]]
+        return np.array([x[:nl] + group_map.dlower(x[:nl], x[nl:], now - x[nl:]) for x in near])
+
+    def normal(self, point: np.ndarray, y_pushed: np.ndarray) -> np.ndarray:
+        """Unit ∇F in the pusher's space at ``point``: it points to the lower mode's side."""
+        x = np.concatenate([np.ravel(point), np.ravel(y_pushed)])
+        g = self.gradF(x)[: len(self.pusher_cols)]
+        return g / (np.linalg.norm(g) + 1e-12)
+
+    def label_of(self, y: np.ndarray, *, s_step: float = 1.0) -> tuple[str, str]:
+        """Identification (ℓ_s, ℓ_y) of a transition observed at y (III.27–III.28)."""
+        y_pushed = y[self.pushed_cols]
+        lab_y = bin_label(y_pushed, self.bin_width)
+        try:
+            _, parts = self.parts_near(y_pushed)
+        except PlanshiftError:
+            return "c0:0", lab_y
+        p = y[self.pusher_cols]
+        best = min(range(len(parts)), key=lambda c: float(np.linalg.norm(parts[c].z(parts[c].closest_s(p)) - p)))
+        s = float(parts[best].closest_s(p))
+        return f"c{best}:{int(round(s / s_step))}", lab_y
+
+    def stats(self) -> dict:
+        per_bin = {lab: boundary_stats(parts) for lab, parts in sorted(self.curves.items())}
+        max_rel = max((st["max_rel_F"] for st in per_bin.values()), default=None)
+        return {
+            "lower": self.lower, "upper": self.upper, "pusher": self.pusher, "pushed": self.pushed,
+            "svm": {"n_support": int(len(self.svm.support_)), "sigma": float(self.svm.sigma_), "nu": float(self.svm.nu_)},
+            "f_range": self.f_range,
+            "curves": {"bins": len(per_bin), "max_rel_F_at_nodes": max_rel,
+                       "E_int_total": float(sum(st["E_int_total"] for st in per_bin.values())),
+                       "all_nodes_within_5pct": bool(all(st["ok"] for st in per_bin.values())),
+                       "per_bin": per_bin, "failed_bins": self.curve_errors},
+        }
+
+    # -- serialisation ------------------------------------------------------------------------
+    def to_tree(self) -> dict:
+        return {
+            "lower": self.lower, "upper": self.upper, "pusher": self.pusher, "pushed": self.pushed,
+            "pusher_cols": list(self.pusher_cols), "pushed_cols": list(self.pushed_cols),
+            "f_range": self.f_range, "bin_width": self.bin_width, "svm": self.svm.to_arrays(),
+            "curves": {lab: {f"p{k}": part.to_arrays() for k, part in enumerate(parts)} for lab, parts in self.curves.items()},
+            "curve_errors": dict(self.curve_errors),
+            "contacts": dict(self.contacts),
+            "contact_x": self.contact_x if self.contact_x is not None else np.empty((0, 0)),
+        }
+
+    @classmethod
+    def from_tree(cls, t: dict) -> "Boundary":
+        b = cls(lower=int(t["lower"]), upper=int(t["upper"]), pusher=int(t["pusher"]), pushed=int(t["pushed"]),
+                pusher_cols=[int(c) for c in t["pusher_cols"]], pushed_cols=[int(c) for c in t["pushed_cols"]],
+                svm=BoundarySVM.from_arrays(t["svm"]), f_range=float(t["f_range"]), bin_width=float(t["bin_width"]))
+        for lab, parts in t["curves"].items():
+            b.curves[lab] = [boundary_from_arrays(parts[f"p{k}"]) for k in range(len(parts))]
+        b.curve_errors = dict(t.get("curve_errors", {}))
+        b.contacts = {lab: np.asarray(v, float) for lab, v in t.get("contacts", {}).items()}
+        b.contact_x = np.asarray(t["contact_x"], float) if "contact_x" in t else None
+        return b

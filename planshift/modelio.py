@@ -1,0 +1,110 @@
+"""The on-disk model format: one ``.npz`` of plain arrays and a JSON header, no pickle.
+
+Layout: every array of every component is stored under ``"<component>/<name>"``;
+the header ``__meta__`` (UTF-8 JSON as a uint8 array) holds the format name and
+version, every non-array value, and a SHA-256 over all arrays (name, dtype,
+shape, bytes).  Loading uses ``allow_pickle=False`` and rejects a wrong format
+or version, a truncated file and any change to an array (checksum).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from typing import Any
+
+import numpy as np
+
+from planshift.errors import ModelFormatError
+
+FORMAT = "planshift-model"
+VERSION = 1
+
+
+def _digest(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def split(tree: dict[str, Any], prefix: str = "") -> tuple[dict, dict[str, np.ndarray]]:
+    """Separate a nested dict into JSON-able values and arrays (arrays named by path)."""
+    meta: dict[str, Any] = {}
+    arrays: dict[str, np.ndarray] = {}
+    for k, v in tree.items():
+        path = f"{prefix}{k}"
+        if isinstance(v, dict):
+            m, a = split(v, path + "/")
+            meta[k] = m
+            arrays.update(a)
+        elif isinstance(v, np.ndarray):
+            if v.dtype == object:
+                raise ModelFormatError(f"{path}: object arrays cannot be saved")
+            arrays[path] = v
+            meta[k] = {"__array__": path}
+        elif isinstance(v, (np.floating, np.integer, np.bool_)):
+            meta[k] = v.item()
+        else:
+            meta[k] = v
+    return meta, arrays
+
+
+def join(meta: Any, arrays: dict[str, np.ndarray]) -> Any:
+    """Inverse of :func:`split`."""
+    if isinstance(meta, dict):
+        if set(meta) == {"__array__"}:
+            try:
+                return arrays[meta["__array__"]]
+            except KeyError:
+                raise ModelFormatError(f"model file lacks the array {meta['__array__']!r}") from None
+        return {k: join(v, arrays) for k, v in meta.items()}
+    if isinstance(meta, list):
+        return [join(v, arrays) for v in meta]
+    return meta
+
+
+def dumps(tree: dict[str, Any]) -> bytes:
+    """Serialise a nested dict of arrays and JSON values to npz bytes."""
+    meta, arrays = split(tree)
+    header = {"format": FORMAT, "version": VERSION, "sha256": _digest(arrays), "tree": meta}
+    try:
+        text = json.dumps(header, allow_nan=False)
+    except ValueError as exc:
+        raise ModelFormatError(f"model holds a non-finite value: {exc}") from None
+    buf = io.BytesIO()
+    np.savez_compressed(buf, __meta__=np.frombuffer(text.encode(), dtype=np.uint8), **arrays)
+    return buf.getvalue()
+
+
+def loads(data: bytes) -> dict[str, Any]:
+    """Parse npz bytes written by :func:`dumps`.
+
+    Raises
+    ------
+    ModelFormatError : not a model file, another version, truncated or tampered.
+    """
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise ModelFormatError(f"not a readable planshift model file (truncated or corrupt: {exc})") from None
+    raw = arrays.pop("__meta__", None)
+    if raw is None:
+        raise ModelFormatError("not a planshift model file (no header)")
+    try:
+        header = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ModelFormatError("model header is not valid JSON") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise ModelFormatError("not a planshift model file")
+    if header.get("version") != VERSION:
+        raise ModelFormatError(f"model format version {header.get('version')!r} is not supported (this planshift reads {VERSION})")
+    if header.get("sha256") != _digest(arrays):
+        raise ModelFormatError("model file checksum mismatch: the file was modified or damaged")
+    return join(header["tree"], arrays)
