@@ -83,6 +83,8 @@ build_start=$(date +%s)
     --ignorefile docker/Dockerfile.dockerignore \
     -f docker/Dockerfile -t "$IMAGE" . >"$WORK/build.log" 2>&1 \
     || { tail -40 "$WORK/build.log" >&2; die "podman build failed (log: $WORK/build.log)"; }
+# earlier check images this replaced (the build stage's layers stay: they are the dependency cache)
+"${PODMAN[@]}" image prune -f --filter dangling=true --filter label=org.opencontainers.image.title=planshift >/dev/null || true
 log "built in $(( $(date +%s) - build_start )) s; image size $("${PODMAN[@]}" image inspect "$IMAGE" --format '{{.Size}}') bytes"
 
 # --- static checks of the image ----------------------------------------------------------------
@@ -109,7 +111,7 @@ cleanup() {
 }
 trap cleanup EXIT
 log "podman run $NAME on 127.0.0.1:$PORT"
-"${RUN[@]}" -d --name "$NAME" \
+"${RUN[@]}" -d --name "$NAME" --read-only --tmpfs /tmp \
     -p "127.0.0.1:$PORT:8000" -v "$VOLUME:/data" "$IMAGE" >/dev/null
 BASE_URL=http://127.0.0.1:$PORT
 

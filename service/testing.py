@@ -103,3 +103,54 @@ class LiveServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+# ----------------------------------------------------------------------------- a learned model, once per process
+_LEARNED: list[tuple[Path, str]] = []  # (stopped data dir, ready model id)
+
+
+def learn_over_http(url: str, *, headers: dict[str, str] | None = None, body: dict[str, Any] | None = None,
+                    timeout: float = 600.0) -> tuple[str, list[dict[str, Any]]]:
+    """POST /v1/models and poll the job until it succeeds; returns the model id and every job state seen."""
+    body = body or {"scene": "paper", "seed": 0}
+    with httpx.Client(base_url=url, headers=headers or {}, timeout=60) as c:
+        r = c.post("/v1/models", json=body)
+        if r.status_code != 202:
+            raise RuntimeError(f"POST /v1/models -> {r.status_code}: {r.text}")
+        started = r.json()
+        seen: list[dict[str, Any]] = []
+        deadline = time.monotonic() + timeout
+        while True:
+            job = c.get(f"/v1/jobs/{started['job_id']}").json()
+            seen.append(job)
+            if job["state"] == "succeeded":
+                return started["model_id"], seen
+            if job["state"] in ("failed", "cancelled"):
+                raise RuntimeError(f"learning {job['state']}: {job.get('error')}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"learning did not finish in {timeout} s: {job}")
+            time.sleep(0.25)
+
+
+def remember_learned(data_dir: str | os.PathLike[str], model_id: str) -> None:
+    """Offer a *stopped* server's data directory holding a ready paper/seed-0 model to later callers."""
+    _LEARNED.append((Path(data_dir), model_id))
+
+
+def learned_data_dir(dest: str | os.PathLike[str]) -> str:
+    """Fill ``dest`` with a data directory holding a ready paper/seed-0 model; return the model id.
+
+    Copies one that an earlier test learned (see :func:`remember_learned`) or learns one now through
+    a real server.  Learning takes ~20 s; copying the files of a stopped store is instant.
+    """
+    import shutil
+
+    dest = Path(dest)
+    for src, model_id in reversed(_LEARNED):
+        if src.is_dir():
+            shutil.copytree(src, dest)
+            return model_id
+    with LiveServer(dest) as srv:
+        model_id, _ = learn_over_http(srv.url)
+    remember_learned(dest, model_id)
+    return model_id

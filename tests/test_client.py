@@ -155,3 +155,48 @@ def test_status_codes_map_to_exceptions(server, client):
     assert isinstance(page, pc.ModelPage) and page.limit == 3 and page.items == []
     assert issubclass(pc.UnreachableTargetError, pc.UnprocessableEntityError)
     assert issubclass(pc.RateLimitError, pc.APIStatusError) and issubclass(pc.APIStatusError, pc.PlanshiftClientError)
+
+
+@pytest.mark.slow
+def test_client_end_to_end(server):
+    """learn (and wait, with progress) -> plan -> step loop -> rollout -> refusals -> delete, all through the client."""
+    from planshift.world import World
+
+    events = []
+    with pc.Client(server.url, api_key=API_KEY, timeout=60) as c:
+        model = c.models.learn(scene="paper", seed=0, on_progress=events.append, poll_interval=0.25, timeout=600)
+        assert model.state == "ready" and model.groups and model.groups[0] == [0, 1]
+        assert model.n_observations == 4 and len(model.checksum) == 64
+        assert events and events[-1].state == "succeeded"
+        assert [e.progress for e in events] == sorted(e.progress for e in events)
+        assert model.id in [m.id for m in c.models.list().items]
+
+        world = World("paper")
+        obs = world.reset(seed=1)
+        plan = c.plans.create(model.id, observation=obs.y, joints=obs.theta, target={0: 1.3, 1: 0.6})
+        assert isinstance(plan, pc.Plan) and plan.feasible and c.plans.get(plan.id).plan == plan.plan
+        for _ in range(400):
+            step = c.plans.step(plan.id, observation=obs.y, joints=obs.theta)
+            if step.done:
+                break
+            obs = world.step(step.dtheta)
+        assert step.done
+
+        roll = c.rollouts.create(model.id, target={2: 0.5}, seed=0)
+        assert isinstance(roll, pc.Rollout) and roll.success and roll.steps > 0
+
+        with pytest.raises(pc.UnreachableTargetError) as e:
+            c.plans.create(model.id, observation=obs.y, joints=obs.theta, target={3: 3.0})
+        assert e.value.reason and e.value.status_code == 422
+        assert c.models.figure(model.id)[:8] == b"\x89PNG\r\n\x1a\n"
+
+        started = c.models.create(scene="paper", seed=5)
+        with pytest.raises(pc.ConflictError):
+            c.plans.create(started.model_id, observation=obs.y, joints=obs.theta, target={0: 1.3, 1: 0.6})
+        assert c.jobs.cancel(started.job_id).state == "cancelled"
+        with pytest.raises(pc.JobFailedError, match="cancelled"):
+            c.jobs.wait(started.job_id)
+
+        c.models.delete(model.id)
+        with pytest.raises(pc.NotFoundError):
+            c.models.get(model.id)

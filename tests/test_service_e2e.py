@@ -1,0 +1,306 @@
+"""End to end against a real uvicorn process: learn -> poll -> plan -> step loop -> rollout; restart;
+crash recovery; the job queue's limits and a cancel that really stops the worker.
+
+The robot for the step loop is the library's own DART world, run here in the test (the client side),
+exactly as a user with their own simulator would.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from planshift.world import World
+from service.store import snapshot_of
+from service.testing import LiveServer, remember_learned
+
+pytestmark = pytest.mark.slow
+
+TASK1 = {"0": 1.3, "1": 0.6}  # hand to [1.3, 0.6]
+TASK2 = {"2": 0.5}  # box to 0.5
+TASK3 = {"3": 1.9}  # disc to 1.9, through the box
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def problem(r: httpx.Response, status: int, slug: str | None = None) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    body = r.json()
+    assert body["detail"].endswith(".") and "Traceback" not in r.text
+    if slug:
+        assert body["type"] == f"urn:planshift:problem:{slug}", body
+    return body
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory):
+    """A server that has learned one model through the API, and what that took."""
+    data = tmp_path_factory.mktemp("e2e") / "data"
+    srv = LiveServer(data).start()
+    t0 = time.perf_counter()
+    with srv.client() as c:
+        r = c.post("/v1/models", json={"scene": "paper", "seed": 0})
+        assert r.status_code == 202, r.text
+        started = r.json()
+        assert r.headers["location"] == f"/v1/jobs/{started['job_id']}"
+        # still learning: plans are refused with 409, not attempted
+        early = c.post(f"/v1/models/{started['model_id']}/plans",
+                       json={"observation": [1.0, 0.5, 0.7, 1.6], "joints": [0.0, -1.0], "target": TASK1})
+        seen = []
+        while True:
+            job = c.get(f"/v1/jobs/{started['job_id']}").json()
+            seen.append(job)
+            if job["state"] not in ("queued", "running"):
+                break
+            time.sleep(0.25)
+    info = {"model_id": started["model_id"], "job_id": started["job_id"], "early": early, "jobs": seen,
+            "learn_s": time.perf_counter() - t0}
+    yield srv, info
+    srv.stop()
+    if seen[-1]["state"] == "succeeded":
+        remember_learned(data, started["model_id"])
+
+
+@pytest.fixture(scope="module")
+def http(learned):
+    srv, _ = learned
+    with srv.client() as c:
+        yield c
+
+
+def test_learning_job_reports_progress_and_yields_a_model(learned, http):
+    srv, info = learned
+    problem(info["early"], 409, "model-not-ready")
+    jobs = info["jobs"]
+    assert jobs[-1]["state"] == "succeeded", jobs[-1]
+    progress = [j["progress"] for j in jobs]
+    assert progress == sorted(progress) and progress[-1] == 1.0
+    assert {"babble", "fit"} <= {j["stage"] for j in jobs}
+    m = http.get(f"/v1/models/{info['model_id']}").json()
+    assert m["state"] == "ready" and m["n_observations"] == 4 and m["n_joints"] == 2
+    assert m["summary"]["groups"][0] == [0, 1] and len(m["summary"]["groups"]) >= 2
+    artifact = srv.data_dir / "artifacts" / m["checksum"][:2] / f"{m['checksum']}.bin"
+    assert hashlib.sha256(artifact.read_bytes()).hexdigest() == m["checksum"]
+    assert m["size_bytes"] == artifact.stat().st_size
+    listed = http.get("/v1/models", params={"state": "ready"}).json()
+    assert [x["id"] for x in listed["items"]] == [info["model_id"]] and listed["total"] == 1
+    png = http.get(f"/v1/models/{info['model_id']}/figures/boundaries")
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png" and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    metrics = http.get("/metrics").text
+    assert 'planshift_jobs{state="succeeded"} 1' in metrics
+
+
+def _close_loop(http, plan_id, world, obs, max_steps=400):
+    steps = []
+    for _ in range(max_steps):
+        r = http.post(f"/v1/plans/{plan_id}/step",
+                      json={"observation": obs.y.tolist(), "joints": obs.theta.tolist()})
+        assert r.status_code == 200, r.text
+        s = r.json()
+        steps.append(s)
+        if s["done"]:
+            break
+        obs = world.step(np.asarray(s["dtheta"]))
+    return steps, obs
+
+
+def test_plan_then_step_loop_reaches_the_target(learned, http):
+    _, info = learned
+    world = World("paper")
+    obs = world.reset(seed=0)
+    before = snapshot_of(learned[0].data_dir)
+    r = http.post(f"/v1/models/{info['model_id']}/plans",
+                  json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK1})
+    assert r.status_code == 201, r.text
+    plan = r.json()
+    assert r.headers["location"] == f"/v1/plans/{plan['id']}"
+    assert plan["feasible"] and plan["mode_sequence"] and plan["target"] == TASK1
+    assert http.get(f"/v1/plans/{plan['id']}").json()["plan"] == plan["plan"]
+    assert len(snapshot_of(learned[0].data_dir)["tables"]["plans"]) == len(before["tables"]["plans"]) + 1
+    steps, obs = _close_loop(http, plan["id"], world, obs)
+    assert steps[-1]["done"], steps[-1]
+    assert np.linalg.norm(obs.y_true[:2] - np.array([1.3, 0.6])) < 0.05
+    assert all(len(s["dtheta"]) == 2 and all(np.isfinite(s["dtheta"])) for s in steps)
+
+
+def test_plan_through_the_tool_and_rollout(learned, http):
+    _, info = learned
+    world = World("paper")
+    obs = world.reset(seed=0)
+    r = http.post(f"/v1/models/{info['model_id']}/plans",
+                  json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK3})
+    assert r.status_code == 201, r.text
+    assert len(r.json()["mode_sequence"]) >= 3  # hand -> hand+box -> hand+box+disc
+    out = http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK2, "seed": 0})
+    assert out.status_code == 200, out.text
+    roll = out.json()
+    assert roll["success"] and roll["steps"] > 0 and roll["trajectory"]
+    again = http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK2, "seed": 0}).json()
+    assert again == roll  # deterministic for a seed
+
+
+@pytest.mark.parametrize(
+    ("target", "words"),
+    [({"3": 3.0}, None), ({"0": 3.0, "1": 3.0}, None), ({"2": -1.0}, None), ({"0": 1.0, "2": 0.5}, None)],
+)
+def test_unreachable_target_is_422_with_reason_and_nothing_stored(learned, http, target, words):
+    srv, info = learned
+    obs = World("paper").reset(seed=0)
+    before = snapshot_of(srv.data_dir)
+    r = http.post(f"/v1/models/{info['model_id']}/plans",
+                  json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": target})
+    body = problem(r, 422, "unreachable-target")
+    assert body["reason"]
+    assert snapshot_of(srv.data_dir) == before
+
+
+def test_state_that_does_not_fit_the_model_is_422(learned, http):
+    srv, info = learned
+    before = snapshot_of(srv.data_dir)
+    url = f"/v1/models/{info['model_id']}/plans"
+    problem(http.post(url, json={"observation": [1.0, 0.5, 0.7], "joints": [0.0, -1.0], "target": TASK1}), 422)
+    problem(http.post(url, json={"observation": [1.0, 0.5, 0.7, 1.6], "joints": [0.0], "target": TASK1}), 422)
+    problem(http.post(url, json={"observation": [1.0, 0.5, 0.7, 1.6], "joints": [0.0, -1.0], "target": {"4": 1.0}}),
+            422)
+    problem(http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK1, "max_steps": 10**5}), 422,
+            "limit-exceeded")
+    assert snapshot_of(srv.data_dir) == before
+
+
+def test_restart_keeps_models_and_plans(learned, tmp_path):
+    srv, info = learned
+    obs = World("paper").reset(seed=3)
+    body = {"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK1}
+    with srv.client() as c:
+        first = c.post(f"/v1/models/{info['model_id']}/plans", json=body).json()
+        step_before = c.post(f"/v1/plans/{first['id']}/step",
+                             json={"observation": body["observation"], "joints": body["joints"]}).json()
+    assert srv.stop() == 0  # graceful SIGTERM
+    srv.start()  # same data directory, new process
+    with srv.client() as c:
+        m = c.get(f"/v1/models/{info['model_id']}").json()
+        assert m["state"] == "ready"
+        again = c.post(f"/v1/models/{info['model_id']}/plans", json=body).json()
+        assert again["plan"] == first["plan"]  # same model, same input, same plan
+        assert c.get(f"/v1/plans/{first['id']}").json()["plan"] == first["plan"]
+        step_after = c.post(f"/v1/plans/{first['id']}/step",
+                            json={"observation": body["observation"], "joints": body["joints"]}).json()
+        assert step_after == step_before  # the controller is rebuilt from the stored plan
+
+
+def test_tampered_artifact_is_never_served(learned, tmp_path):
+    srv, info = learned
+    copy = tmp_path / "data"
+    srv.stop()
+    try:
+        shutil.copytree(srv.data_dir, copy)
+    finally:
+        srv.start()
+    m = next(iter((copy / "artifacts").glob("*/*.bin")))
+    data = bytearray(m.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    m.write_bytes(bytes(data))
+    obs = World("paper").reset(seed=0)
+    with LiveServer(copy) as other, other.client() as c:
+        r = c.post(f"/v1/models/{info['model_id']}/plans",
+                   json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK1})
+        body = problem(r, 500, "artifact-corrupt")
+        assert "checksum" in body["detail"]
+        assert c.get(f"/v1/models/{info['model_id']}").status_code == 200  # metadata is still there
+
+
+def test_delete_model_then_404(learned, tmp_path):
+    srv, info = learned
+    copy = tmp_path / "data"
+    srv.stop()
+    try:
+        shutil.copytree(srv.data_dir, copy)
+    finally:
+        srv.start()
+    with LiveServer(copy) as other, other.client() as c:
+        assert c.delete(f"/v1/models/{info['model_id']}").status_code == 204
+        problem(c.get(f"/v1/models/{info['model_id']}"), 404, "not-found")
+        problem(c.delete(f"/v1/models/{info['model_id']}"), 404)
+        assert list((copy / "artifacts").glob("*/*.bin")) == []
+        assert snapshot_of(copy)["tables"]["plans"] == []
+
+
+# ----------------------------------------------------------------------------- jobs: limits, cancel, crash
+def _running_pid(data_dir, job_id, timeout=60):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for row in snapshot_of(data_dir)["tables"]["jobs"]:
+            if row[0] == job_id and row[2] == "running" and row[6]:
+                return row[6]
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} never ran")
+
+
+def test_queue_bound_429_and_cancel_really_stops(tmp_path):
+    env = {"PLANSHIFT_MAX_CONCURRENT_JOBS": "1", "PLANSHIFT_MAX_QUEUED_JOBS": "1", "PLANSHIFT_RETRY_AFTER_S": "7"}
+    with LiveServer(tmp_path / "data", env=env) as srv, srv.client() as c:
+        a = c.post("/v1/models", json={"scene": "paper", "seed": 1}).json()
+        b = c.post("/v1/models", json={"scene": "paper", "seed": 2}).json()
+        before = snapshot_of(srv.data_dir)
+        r = c.post("/v1/models", json={"scene": "paper", "seed": 3})
+        problem(r, 429, "too-many-jobs")
+        assert r.headers["retry-after"] == "7"
+        after = snapshot_of(srv.data_dir)
+        assert [row[0] for row in after["tables"]["models"]] == [row[0] for row in before["tables"]["models"]]
+        assert c.get(f"/v1/jobs/{b['job_id']}").json()["state"] == "queued"
+
+        pid = _running_pid(srv.data_dir, a["job_id"])
+        assert alive(pid)
+        r = c.delete(f"/v1/jobs/{a['job_id']}")
+        assert r.status_code == 200 and r.json()["state"] == "cancelled"
+        assert not alive(pid)  # stopped before DELETE answered
+        assert c.get(f"/v1/models/{a['model_id']}").json()["state"] == "cancelled"
+        problem(c.delete(f"/v1/jobs/{a['job_id']}"), 409, "job-finished")
+
+        pid_b = _running_pid(srv.data_dir, b["job_id"])  # b got the freed slot
+        problem(c.delete(f"/v1/models/{b['model_id']}"), 409, "model-not-ready")  # learning: cancel first
+        assert c.delete(f"/v1/jobs/{b['job_id']}").json()["state"] == "cancelled" and not alive(pid_b)
+        assert c.delete(f"/v1/models/{b['model_id']}").status_code == 204
+        text = c.get("/metrics").text
+        assert 'planshift_jobs{state="cancelled"} 2' in text
+
+
+def test_killed_server_leaves_no_worker_and_restart_marks_interrupted(tmp_path):
+    srv = LiveServer(tmp_path / "data").start()
+    try:
+        with srv.client() as c:
+            started = c.post("/v1/models", json={"scene": "paper", "seed": 4}).json()
+        pid = _running_pid(srv.data_dir, started["job_id"])
+        (srv.data_dir / "tmp" / "leftover.tmp").write_bytes(b"half an artifact")
+        srv.stop(kill=True)  # SIGKILL: no shutdown handler runs
+        deadline = time.monotonic() + 10
+        while alive(pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not alive(pid), "the learning worker outlived its server"
+        srv.start()
+        with srv.client() as c:
+            job = c.get(f"/v1/jobs/{started['job_id']}").json()
+            assert (job["state"], job["error"]) == ("failed", "interrupted")
+            assert c.get(f"/v1/models/{started['model_id']}").json()["state"] == "failed"
+            problem(c.post(f"/v1/models/{started['model_id']}/plans",
+                           json={"observation": [1.0, 0.5, 0.7, 1.6], "joints": [0.0, -1.0], "target": TASK1}),
+                    409, "model-not-ready")
+        assert list((srv.data_dir / "tmp").iterdir()) == []
+    finally:
+        srv.stop()
