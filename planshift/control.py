@@ -48,6 +48,7 @@ class Controller:
         self.chain = self.model.chain(self.plan.group)
         self.sub = "route"         # route → touch → (next k) … → target
         self.ways = None
+        self.anchors: dict = {}
         self.best, self.since, self.lost = np.inf, 0, 0
         if len(self.chain) == 1:
             self.sub = "target"
@@ -94,6 +95,8 @@ class Controller:
         if self.sub in ("route", "touch"):
             nxt = chain[k + 1]
             if mode is not None and mode == m.tip_mode(nxt):  # the planned transition happened
+                lower = chain[k]
+                self.anchors[lower] = (y[m.groups[lower]].copy(), y[m.groups[nxt]].copy())
                 self.k += 1
                 self.sub = "target" if self.k == len(chain) - 1 else "route"
                 self.ways, self.best, self.since, self.lost = None, np.inf, 0, 0
@@ -142,7 +145,7 @@ class Controller:
                 d = self.ways[0] - ytip
                 dist = float(np.linalg.norm(d))
             step = d / max(dist, 1e-12) * min(beta, dist)  # Alg. II (c)-i
-            return self.motion.step(y, theta, tip, step).dtheta
+            return self.motion.step(y, theta, tip, step, anchors=self.anchors).dtheta
         v = self.plan.via_points[k]
         b = m.boundary_between(tip, chain[k + 1])
         # Alg. II (b): the via point moves with the object it is on (k† from the current y)
@@ -163,10 +166,10 @@ class Controller:
                     self.sub = "touch"
                     self._touch_n = n
             step = d / max(dist, 1e-12) * min(beta, dist)
-            return self.motion.step(y, theta, tip, step, keep=tip != 0).dtheta
+            return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors).dtheta
         # touch: into the boundary until the next group moves
         return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n,
-                                allow_touch=frozenset({chain[k + 1]})).dtheta
+                                allow_touch=frozenset({chain[k + 1]}), anchors=self.anchors).dtheta
 
     def _object_shift(self, b, y, v) -> np.ndarray:
         """How far the via point moved since planning because its object moved (III.11)."""

@@ -27,6 +27,10 @@ from planshift.reach import bin_centre
 from planshift.motion import ChainMotion
 
 STAGING = 0.05  # distance of the staging point outside the via point, along the normal
+# Exploration moves faster than the controller's β: 200 steps must carry the box
+# from its start to the disc (≈0.5) and push the disc on (the paper's budget).
+APPROACH_STEP = 0.035
+PUSH_STEP = 0.025
 
 
 class Explorer:
@@ -57,7 +61,7 @@ class Explorer:
                 t += 1
                 if plan is not None and intended is not None:
                     attempted += 1
-                    kept += int(mode == intended)
+                    kept += int(mode in intended)
                 if plan is not None:
                     plan = self._update(plan, prev, obs, mode)
         return {"steps": attempted, "kept": kept, "fraction": round(kept / attempted, 4) if attempted else None}
@@ -94,6 +98,9 @@ class Explorer:
         for q in seen:
             n = b.normal(q, y[b.pushed_cols])
             cands.append((q, n, contact_quality(m, b, q, n, y)))
+        want = self._toward_next(h, y) if deepest and self.rng.random() < 0.8 else 0.0
+        if want:  # step 5: mostly push toward where the next object was seen to start moving
+            cands = [c for c in cands if self._push_sign(h, y, c[0], c[1]) == want] or cands
         good = [c for c in cands if c[2] > 0.9] or sorted(cands, key=lambda c: -c[2])[:3]
         p, n, _ = good[self.rng.integers(len(good))]
         hand = y[m.groups[0]]
@@ -110,7 +117,7 @@ class Explorer:
             d = plan["ways"][0] - hand
             dist = float(np.linalg.norm(d))
             # the route keeps clear of the object; keeping here only fights it at corners
-            r = self.motion.step(y, th, 0, d / max(dist, 1e-9) * min(st.hand_step, dist), keep=False)
+            r = self.motion.step(y, th, 0, d / max(dist, 1e-9) * min(APPROACH_STEP, dist), keep=False)
             return r.dtheta, None
         if plan["stage"] == "touch":
             # the learned F = 0 lies near, not on, the contact: keep moving into the face
@@ -119,15 +126,32 @@ class Explorer:
             return r.dtheta, None
         tip = plan["tip"]
         if plan["sign"] is None:
-            n = plan["normal"]
-            # the sign of the tip's motion that moves the pusher into the face (−n)
-            probe = m.maps[tip].dlower(hand, y[m.groups[tip]], np.ones(len(m.groups[tip])))
-            plan["sign"] = 1.0 if float(probe @ -n) >= 0 else -1.0
-        mag = st.object_step * self.rng.uniform(0.5, 1.0)
+            plan["sign"] = self._push_sign(tip, y, hand, plan["normal"])
+            plan["anchor"] = {m.pusher_of(tip): (hand.copy(), y[m.groups[tip]].copy())}
+        mag = PUSH_STEP * self.rng.uniform(0.7, 1.0)
         dy = plan["sign"] * mag * np.ones(len(m.groups[tip]))
         allow = frozenset(m.pushed_by(tip)) if plan["deepest"] else frozenset()
-        r = self.motion.step(y, th, tip, dy, allow_touch=allow)
-        return r.dtheta, m.tip_mode(tip)
+        r = self.motion.step(y, th, tip, dy, allow_touch=allow, anchors=plan["anchor"])
+        return r.dtheta, (m.tip_mode(tip), *[m.tip_mode(h) for h in allow])
+
+    def _push_sign(self, tip, y, contact, normal) -> float:
+        """Sign of the tip group's motion that moves the pusher into the face (along −normal)."""
+        m = self.model
+        probe = m.maps[tip].dlower(contact, y[m.groups[tip]], np.ones(len(m.groups[tip])))
+        return 1.0 if float(probe @ -np.asarray(normal)) >= 0 else -1.0
+
+    def _toward_next(self, h, y) -> float:
+        """+1/−1: the direction of group h toward where a group it pushes was seen to start moving."""
+        m = self.model
+        for nxt in m.pushed_by(h):
+            mode = m.tip_mode(nxt)
+            if mode is None:
+                continue
+            seen = self.disc.mode_data(mode)["y"]
+            if len(seen):
+                d = float(np.median(seen[:, m.groups[h]][:, 0]) - y[m.groups[h]][0])
+                return 1.0 if d >= 0 else -1.0
+        return 0.0
 
     def _update(self, plan, prev, obs, mode):
         m = self.model
@@ -154,9 +178,10 @@ class Explorer:
             return None if plan["travel"] > 0.12 or plan["stall"] > 5 else plan
         # pushing: deeper mode reached → explore there; mode lost for a while → approach again
         deeper = [h for h in m.pushed_by(plan["tip"]) if m.tip_mode(h) is not None and mode == m.tip_mode(h)]
-        if deeper and plan["deepest"] and deeper[0] in m.maps:
-            plan["tip"] = deeper[0]
-            plan["boundary"] = m.boundary_between(m.pusher_of(deeper[0]), deeper[0]) or plan["boundary"]
+        if deeper and plan["deepest"]:
+            # the deeper mode is explored by driving the same chain on: the box carries
+            # the disc, so the poorly-known disc → box mapping is not needed yet
+            plan["lost"] = 0
             return plan
         if mode != tip_mode and not (mode is not None and mode in [m.tip_mode(h) for h in m.pushed_by(plan["tip"])]):
             plan["lost"] += 1

@@ -48,10 +48,13 @@ class ChainMotion:
         return out[::-1]
 
     def step(self, y: np.ndarray, theta: np.ndarray, tip: int, dy_tip: np.ndarray, *,
-             allow_touch: frozenset = frozenset(), keep: bool = True) -> StepResult:
+             allow_touch: frozenset = frozenset(), keep: bool = True, anchors: dict | None = None) -> StepResult:
         """Δθ realising ``dy_tip`` for the chain ending in ``tip``.
 
         ``allow_touch`` holds the groups the tip may touch this step (the next transition).
+        ``anchors`` maps a pusher group to (its contact point, the pushed group's value then): the
+        contact moves with the pushed group by the mapping (III.11), and the pusher is held on it
+        across the push direction, so it does not slide off the face over a long push (ours).
         """
         L = self.L
         chain = self.chain(tip)
@@ -73,6 +76,12 @@ class ChainMotion:
                 kept &= ok
         for upper, lower in zip(chain[::-1], chain[::-1][1:]):  # down the chain, III.11
             d_low = L.maps[upper].dlower(g[lower], g[upper], dy[upper])
+            if anchors and lower in anchors:
+                a, qa = anchors[lower]
+                expected = a + L.maps[upper].dlower(a, qa, g[upper] + dy[upper] - qa)
+                err = expected - g[lower] - d_low
+                u = d_low / (np.linalg.norm(d_low) + 1e-12)
+                d_low = d_low + 0.5 * (err - (err @ u) * u)
             if keep:  # keep the contact of this link (boundary below the upper group)
                 b = L.boundary_between(lower, upper)
                 if b is not None:
