@@ -1,0 +1,163 @@
+"""The learning protocol, the model file, planning refusals and Task 1 on the real DART world (issues 5, 6).
+
+Learning the default protocol takes ~15 s, so this module is marked slow.
+"""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from planshift.control import rollout
+from planshift.errors import InvalidInputError, ModelFormatError, UnreachableTargetError
+from planshift.learn import Budget, learn
+from planshift.model import Model
+from planshift.planner import plan
+from planshift.world import World
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def model():
+    return learn("paper", seed=2)
+
+
+@pytest.fixture(scope="module")
+def start(model):
+    obs = World(model.scene).reset(seed=0)
+    return obs
+
+
+def test_learns_the_true_groups(model):
+    s = model.summary()
+    assert s["groups"][:2] == [[0, 1], [2]]
+    assert s["groups"] in ([[0, 1], [2]], [[0, 1], [2], [3]])
+    for key in ("modes", "transitions", "boundaries", "reach", "timings", "mode_keeping"):
+        assert key in s
+    assert s["timings"]["total_s"] > 0
+    assert [0, 1] in s["transitions"]
+    b = s["boundaries"][0]
+    assert b["svm"]["n_support"] > 0 and b["curves"]["bins"] >= 2
+    assert 0.0 <= s["mode_keeping"]["explore2"]["fraction"] <= 1.0
+
+
+def test_model_round_trip_gives_identical_plans(tmp_path, model, start):
+    path = tmp_path / "m.npz"
+    model.save(path)
+    again = Model.load(path)
+    target = {0: 1.3, 1: 0.6}
+    a = plan(model, observation=start.y, joints=start.theta, target=target).to_dict()
+    b = plan(again, observation=start.y, joints=start.theta, target=target).to_dict()
+    assert a == b
+    assert again.summary()["groups"] == model.summary()["groups"]
+
+
+def test_damaged_model_files_are_refused(tmp_path, model):
+    data = bytearray(model.to_bytes())
+    (tmp_path / "trunc.npz").write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(ModelFormatError):
+        Model.load(tmp_path / "trunc.npz")
+    with pytest.raises(ModelFormatError):
+        Model.load(tmp_path / "missing.npz")
+    import io
+    import zipfile
+
+    # change one array inside a valid zip: the checksum must catch it
+    src = zipfile.ZipFile(io.BytesIO(bytes(data)))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as dst:
+        for item in src.infolist():
+            raw = src.read(item.filename)
+            if item.filename.startswith("kin/") or item.filename.startswith("boundaries"):
+                raw = raw[:-1] + bytes([raw[-1] ^ 1])
+            dst.writestr(item, raw)
+    with pytest.raises(ModelFormatError):
+        Model.from_bytes(out.getvalue())
+
+
+def test_wrong_version_is_refused(model):
+    from planshift import modelio
+
+    tree = model.to_tree()
+    data = modelio.dumps(tree)
+    orig = modelio.VERSION
+    try:
+        modelio.VERSION = orig + 1
+        with pytest.raises(ModelFormatError, match="version"):
+            modelio.loads(data)
+    finally:
+        modelio.VERSION = orig
+
+
+@pytest.mark.parametrize("target, words", [
+    ({3: 3.0}, "reachable region"),
+    ({0: 3.0, 1: 3.0}, "reachable region"),
+    ({2: -1.0}, "reachable region"),
+    ({0: 1.0, 2: 0.5}, "different groups"),
+    ({0: 1.0}, "part of group"),
+])
+def test_unreachable_targets_are_refused_with_a_reason(model, start, target, words):
+    if 3 in target and model.group_of(3) is None:
+        words = "never moved"
+    with pytest.raises(UnreachableTargetError, match=words):
+        plan(model, observation=start.y, joints=start.theta, target=target)
+
+
+@pytest.mark.parametrize("target", [{9: 1.0}, {2: float("nan")}, {2: float("inf")}, {}, {"x": 1.0}, {2: True}])
+def test_malformed_targets_are_invalid_input(model, start, target):
+    with pytest.raises(InvalidInputError):
+        plan(model, observation=start.y, joints=start.theta, target=target)
+
+
+def test_bad_observation_is_invalid_input(model, start):
+    with pytest.raises(InvalidInputError):
+        plan(model, observation=[np.nan] * 4, joints=start.theta, target={0: 1.3, 1: 0.6})
+    with pytest.raises(InvalidInputError):
+        plan(model, observation=start.y[:3], joints=start.theta, target={0: 1.3, 1: 0.6})
+
+
+def test_task1_hand_reaches_the_target_in_dart(model):
+    r = rollout(model, target={0: 1.3, 1: 0.6}, seed=0)
+    assert r["success"] and r["final_error"] <= 0.01
+    assert r["mode_sequence"] == [[0]]
+
+
+def test_budget_validation():
+    with pytest.raises(InvalidInputError):
+        Budget.parse({"babble_steps": 10**9})
+    with pytest.raises(InvalidInputError):
+        Budget.parse({"babble_steps": True})
+    with pytest.raises(InvalidInputError):
+        Budget.parse({"nope": 1})
+    assert Budget.parse(None) == Budget()
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "planshift.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_cli_learn_inspect_plan_run(tmp_path):
+    out = tmp_path / "m.npz"
+    r = _cli("learn", "--scene", "paper", "--seed", "0", "--out", str(out), "--budget",
+             '{"babble_steps": 1500, "explore2_steps": 100, "explore3_steps": 100}')
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["groups"][0] == [0, 1] and "timings" in s and "total_s" in s["timings"]
+    assert "babble" in r.stderr  # progress lines for a person
+    r = _cli("inspect", str(out))
+    assert r.returncode == 0 and json.loads(r.stdout)["observation_labels"][:2] == ["hand.x", "hand.y"]
+    r = _cli("plan", "--model", str(out), "--target", "0=1.3", "--target", "1=0.6", "--seed", "0")
+    assert r.returncode == 0, r.stderr
+    p = json.loads(r.stdout)
+    assert p["feasible"] is True and p["mode_sequence"] == [[0]]
+    r = _cli("plan", "--model", str(out), "--target", "3=3.0")
+    assert r.returncode == 2 and json.loads(r.stdout)["feasible"] is False and "Traceback" not in r.stderr
+    r = _cli("run", "--model", str(out), "--target", "0=1.3", "--target", "1=0.6", "--seed", "1")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    for key in ("success", "final_error", "steps", "mode_sequence", "replans"):
+        assert key in res
+    r = _cli("plan", "--model", str(tmp_path / "nope.npz"), "--target", "0=1")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
