@@ -1,0 +1,158 @@
+"""Automatic choice of the kernel width sigma and the LSVM parameter nu.
+
+The paper fixes sigma and nu by hand.  We choose them by validation on
+held-out points: a seeded, stratified split (``validation_fraction`` of each
+mode held out), a fit for every grid point on the rest, and the pair with the
+best balanced accuracy on the held-out points wins.  Balanced accuracy (mean
+of the two per-mode recalls) is the score because mode-j points are a few
+percent of B_ij: plain accuracy would reward "always mode i".  Ties -- common,
+since a few dozen held-out mode-j points give a coarse score -- are broken by
+the class-balanced mean squared hinge loss on the held-out points (the loss
+the LSVM primal itself uses), then by the larger sigma and the smaller nu (the
+smoother boundary).
+
+sigma is in *scaled* units (:mod:`planshift.svm_kernel`), where the data has
+unit RMS spread per feature, so one grid fits data of any size.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planshift.errors import SolverError
+from planshift.svm_core import class_weights, fit_dual_path, margins
+
+SIGMA_GRID = (0.25, 0.35, 0.5, 0.7, 1.0, 1.4)
+NU_GRID = (1.0, 10.0, 100.0, 1000.0)
+# Below this many points in the smaller class on either side of the split, a
+# held-out score means nothing; the defaults are used instead (and reported).
+MIN_VALIDATION_POINTS = 4
+DEFAULT_SIGMA = 0.7
+DEFAULT_NU = 100.0
+
+
+def balanced_accuracy(d_true: np.ndarray, d_pred: np.ndarray) -> float:
+    """Mean of the per-class recalls for labels +1/-1.
+
+    Examples
+    --------
+    >>> balanced_accuracy(np.array([1, 1, 1, -1]), np.array([1, 1, 1, 1]))
+    0.5
+    """
+    recalls = [float(np.mean(d_pred[d_true == c] == c)) for c in (1, -1) if np.any(d_true == c)]
+    return float(np.mean(recalls))
+
+
+def stratified_split(d: np.ndarray, fraction: float, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (train, held_out) with ``fraction`` of each class held out.
+
+    Examples
+    --------
+    >>> tr, va = stratified_split(np.array([1] * 8 + [-1] * 4), 0.25, np.random.default_rng(0))
+    >>> len(tr), len(va)
+    (9, 3)
+    """
+    train, held = [], []
+    for c in (1, -1):
+        idx = rng.permutation(np.flatnonzero(d == c))
+        k = int(round(fraction * len(idx)))
+        held.append(idx[:k])
+        train.append(idx[k:])
+    return np.sort(np.concatenate(train)), np.sort(np.concatenate(held))
+
+
+@dataclass
+class Selection:
+    """Outcome of the hyperparameter search.
+
+    Attributes
+    ----------
+    sigma, nu : float
+        The chosen pair.
+    method : str
+        ``"validation"``, ``"fixed"`` (both given by the user) or ``"default"``
+        (too few points to validate).
+    scores : list of dict
+        One row per grid point: sigma, nu, bacc, hinge, n_support, or error.
+    """
+
+    sigma: float
+    nu: float
+    method: str
+    scores: list = field(default_factory=list)
+
+
+def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
+                           sigma_grid=None, nu_grid=None, class_weight="balanced",
+                           validation_fraction: float = 0.25, max_points=None,
+                           bias_scale: float = 1.0, solver_options=None,
+                           rng: np.random.Generator) -> Selection:
+    """Pick (sigma, nu) by held-out balanced accuracy (see the module docstring).
+
+    A user-given ``sigma`` or ``nu`` is kept fixed and only the other is searched.
+
+    Parameters
+    ----------
+    S : (n, p) scaled features
+    d : (n,) labels +1/-1
+    sigma, nu : float or None
+    sigma_grid, nu_grid : sequences or None (defaults ``SIGMA_GRID``, ``NU_GRID``)
+    class_weight : see :func:`planshift.svm_core.class_weights`
+    validation_fraction : float in (0, 1)
+    max_points, bias_scale, solver_options : as for the final fit
+    rng : numpy Generator
+
+    Returns
+    -------
+    Selection
+
+    Raises
+    ------
+    SolverError
+        When every grid point failed to solve (the last failure is re-raised).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> S = rng.normal(size=(200, 2)); d = np.where(np.hypot(*S.T) < 1.0, -1.0, 1.0)
+    >>> sel = select_hyperparameters(S, d, nu_grid=[10.0], sigma_grid=[0.5, 1.0], rng=rng)
+    >>> sel.method, sel.sigma in (0.5, 1.0)
+    ('validation', True)
+    """
+    if sigma is not None and nu is not None:
+        return Selection(float(sigma), float(nu), "fixed")
+    sigmas = [float(sigma)] if sigma is not None else [float(s) for s in (sigma_grid or SIGMA_GRID)]
+    nus = sorted([float(nu)] if nu is not None else [float(v) for v in (nu_grid or NU_GRID)])
+    tr, va = stratified_split(d, validation_fraction, rng)
+    n_min = min(min(np.sum(d[tr] == c), np.sum(d[va] == c)) for c in (1, -1))
+    if n_min < MIN_VALIDATION_POINTS:
+        return Selection(float(sigma) if sigma is not None else DEFAULT_SIGMA,
+                         float(nu) if nu is not None else DEFAULT_NU, "default")
+    c_tr = class_weights(d[tr], class_weight)
+    c_va = class_weights(d[va], "balanced")  # the score weighs the modes equally
+    rows, best, best_key, last_error = [], None, None, None
+    seed = int(rng.integers(2**63 - 1))
+    for s in sigmas:
+        try:
+            fits = fit_dual_path(S[tr], d[tr], c_tr, s, nus, max_points=max_points,
+                                 rng=np.random.default_rng(seed), bias_scale=bias_scale,
+                                 solver_options=solver_options)
+        except SolverError as exc:
+            # One bad grid point must not sink the search; it is recorded.
+            last_error = exc
+            rows.extend({"sigma": s, "nu": v, "error": exc.status} for v in nus)
+            continue
+        for v, fit in zip(nus, fits):
+            m = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
+            bacc = balanced_accuracy(d[va], np.where(m >= 0, d[va], -d[va]))
+            hinge = float(np.sum(c_va * np.maximum(0.0, 1.0 - m) ** 2) / np.sum(c_va))
+            rows.append({"sigma": s, "nu": v, "bacc": bacc, "hinge": hinge,
+                         "n_support": int(len(fit.support))})
+            key = (round(bacc, 12), -hinge, s, -v)
+            if best_key is None or key > best_key:
+                best_key, best = key, (s, v)
+    if best is None:
+        raise last_error
+    return Selection(best[0], best[1], "validation", rows)
