@@ -8,7 +8,8 @@ Prints one JSON line per seed on stdout::
 (the phases are whatever ``model.timings`` holds), then a final line with the median of each
 column over the seeds and whether the target holds: median total under 20 s on this 2-core
 machine.  Seeds run one after another in this process, so the numbers are for one core busy
-with learning; anything else running on the machine shows up in them.
+with learning; anything else running on the machine shows up in ``total_s`` (wall) but hardly
+in ``cpu_s`` (this process's CPU time), so a gap between the two means a loaded machine.
 
 Each learned model is written to the model cache of ``bench/tasks.py``, so running this first
 saves ``tasks.py`` the learning.
@@ -28,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from tasks import cache_path, parse_seeds, source_hash  # noqa: E402
 
 from planshift.babble import babble  # noqa: E402
+from planshift.demo import stdout_to_stderr  # noqa: E402
 from planshift.learn import learn  # noqa: E402
 
 TARGET_S = 20.0
@@ -44,11 +46,13 @@ def main(argv=None) -> int:
     babble("paper", 200, 0)  # warm-up: the first DART world pays one-off costs a user pays once per process
     rows = []
     for seed in seeds:
-        t0 = time.perf_counter()
-        model = learn("paper", seed=seed)
-        wall = time.perf_counter() - t0
+        t0, c0 = time.perf_counter(), time.process_time()
+        with stdout_to_stderr():  # stdout is for the JSON lines only
+            model = learn("paper", seed=seed)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         row = {"seed": seed, "total_s": round(float(model.timings.get("total_s", wall)), 3)}
         row.update({k: v for k, v in model.timings.items() if k != "total_s"})
+        row["cpu_s"] = round(cpu, 3)  # CPU time of this process: what wall time would be on an idle machine
         row["groups"] = len(model.groups)
         rows.append(row)
         print(json.dumps(row), flush=True)

@@ -2,7 +2,7 @@
 
 Prints one JSON line per task kind on stdout (progress on stderr)::
 
-    {"task": "T3", "runs": 10, "successes": 9, "refused": 0, "median_final_error": ..., "median_steps": ...,
+    {"task": "T3", "runs": 10, "successes": 9, "refused": 0, "errors": 0, "median_final_error": ..., "median_steps": ...,
      "path_ratio": ..., "plan_ms_p50": ..., "plan_ms_p95": ..., "plan_ms_cold_p50": ..., "seeds": [...]}
 
 Task kinds (targets by index into y of the ``paper`` scene):
@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from planshift.control import rollout  # noqa: E402
+from planshift.demo import stdout_to_stderr  # noqa: E402
 from planshift.errors import PlanshiftError, UnreachableTargetError  # noqa: E402
 from planshift.oracle import forward, oracle_path_length  # noqa: E402
 from planshift.planner import plan  # noqa: E402
@@ -57,10 +58,16 @@ BOX_RANGE, DISC_RANGE = (0.35, 1.2), (1.65, 1.9)
 
 
 # -- model cache (shared with bench/learn_time.py) ---------------------------------------------
+#: modules that cannot change what is learned (presentation and command line)
+_NOT_LEARNING = {"figures.py", "demo.py", "cli.py", "cli_learn.py", "cli_plan.py", "cli_serve.py"}
+
+
 def source_hash() -> str:
     """Hash of the library's source: a cached model is only reused by the code that learned it."""
     h = hashlib.sha1()
     for p in sorted((ROOT / "planshift").glob("*.py")):
+        if p.name in _NOT_LEARNING:
+            continue
         h.update(p.name.encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
@@ -89,7 +96,8 @@ def get_model(seed: int, *, fresh: bool = False):
         except ModelFormatError:
             pass  # a stale or broken cache entry: learn again
     t0 = time.perf_counter()
-    model = learn("paper", seed=seed)
+    with stdout_to_stderr():  # stdout is for the JSON lines only
+        model = learn("paper", seed=seed)
     model.save(path)
     return model, time.perf_counter() - t0, False
 
@@ -151,17 +159,19 @@ def targets_for(kind: str, seed: int, n_random: int, scene) -> list[tuple[dict[i
 
 
 # -- one run --------------------------------------------------------------------------------------------
-def plan_latency(model, obs, target, repeats: int) -> tuple[float, list[float], bool]:
-    """(first call ms, warm call ms list, refused) for plan() at the observation."""
-    times, refused = [], False
+def plan_latency(model, obs, target, repeats: int) -> tuple[float, list[float], bool, str | None]:
+    """(first call ms, warm call ms list, refused, error) for plan() at the observation."""
+    times, refused, error = [], False, None
     for _ in range(repeats + 1):
         t0 = time.perf_counter()
         try:
             plan(model, observation=obs.y, joints=obs.theta, target=target)
         except UnreachableTargetError:
             refused = True
+        except PlanshiftError as exc:  # the planner failing otherwise is a failure of the run, not of the bench
+            error = f"plan() raised {type(exc).__name__}: {exc}"
         times.append(1e3 * (time.perf_counter() - t0))
-    return times[0], times[1:], refused
+    return times[0], times[1:], refused, error
 
 
 def hand_path_length(scene, traj) -> float:
@@ -173,9 +183,12 @@ def hand_path_length(scene, traj) -> float:
 def run_one(model, kind: str, target: dict[int, float], episode: int, repeats: int) -> dict:
     scene = model.scene
     obs = World(scene).reset(seed=episode)
-    cold, warm, refused = plan_latency(model, obs, target, repeats)
+    cold, warm, refused, error = plan_latency(model, obs, target, repeats)
     rec = {"kind": kind, "target": {str(k): v for k, v in target.items()}, "episode": episode,
            "plan_ms_first": cold, "plan_ms": warm, "refused": refused}
+    if error is not None:
+        rec.update(success=False, error=error)
+        return rec
     if kind == "unreachable":
         rec["success"] = refused
         return rec
@@ -217,6 +230,7 @@ def aggregate(kind: str, recs: list[dict], seeds: list[int]) -> dict:
     return {
         "task": kind, "runs": len(recs), "successes": sum(bool(r["success"]) for r in recs),
         "refused": sum(bool(r["refused"]) for r in recs),
+        "errors": sum("error" in r for r in recs),
         "median_final_error": _median([r["final_error"] for r in ex]),
         "median_steps": _median([r["steps"] for r in ex]),
         "path_ratio": _median(ratios),
@@ -267,7 +281,8 @@ def main(argv=None) -> int:
         for kind in kinds:
             for target, ep in targets_for(kind, seed, args.random, model.scene):
                 t0 = time.perf_counter()
-                rec = run_one(model, kind, target, ep, args.plan_repeats)
+                with stdout_to_stderr():
+                    rec = run_one(model, kind, target, ep, args.plan_repeats)
                 rec["seed"] = seed
                 rec["wall_s"] = round(time.perf_counter() - t0, 3)
                 recs[kind].append(rec)

@@ -12,6 +12,8 @@ say what happened.
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,6 +28,30 @@ TASKS: list[tuple[str, str, dict[int, float]]] = [
     ("Task 2", "box (object 1) to q1 = 0.5", {2: 0.5}),
     ("Task 3", "disc (object 2) to q2 = 1.9", {3: 1.9}),
 ]
+
+
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """Send whatever native code writes to stdout (fd 1) to stderr while the block runs.
+
+    stdout carries the demo's JSON; OSQP 1.x prints "Polishing not needed ..." from C
+    even with verbose off, which would corrupt it.  Python's own ``sys.stdout`` is
+    flushed first so nothing already written is reordered.
+    """
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (captured, embedded): nothing to guard
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        os.dup2(sys.stderr.fileno(), fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
 
 
 def _say(text: str) -> None:
@@ -138,7 +164,8 @@ def run_demo(out_dir="out", seed: int = 0, *, model=None, budget=None) -> dict:
     model_path = None
     if model is None:
         _say(f"planshift demo: learning on the paper scene, seed {seed}")
-        model = learn("paper", seed=seed, budget=budget, progress=_phase_printer(t0))
+        with stdout_to_stderr():
+            model = learn("paper", seed=seed, budget=budget, progress=_phase_printer(t0))
         model_path = str(out / "model.npz")
         model.save(model_path)
         _say(f"  learned in {model.timings.get('total_s', time.perf_counter() - t0):.1f} s; model saved to {model_path}")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import io
 import math
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -565,8 +566,9 @@ def _draw_trajectory(ax, model, result, title: str, *, legend: bool = True, comp
     ax.set_title(title, fontsize=10)
     reason = result.get("reason")
     if reason and not result.get("success"):
-        ax.text(0.02, 0.02, ("refused: " if result.get("refused") else "failed: ") + str(reason)[:110],
-                transform=ax.transAxes, fontsize=7.5, color="tab:red", va="bottom", wrap=True,
+        text = ("refused: " if result.get("refused") else "failed: ") + str(reason)
+        text = "\n".join(textwrap.wrap(text, 60 if compact else 90)[:3])  # stays inside the panel
+        ax.text(0.02, 0.02, text, transform=ax.transAxes, fontsize=7.5, color="tab:red", va="bottom",
                 bbox=dict(facecolor="white", alpha=0.85, edgecolor="tab:red"))
 
 
@@ -609,7 +611,7 @@ def overview_png(model, results: list[tuple[str, dict]], path=None) -> bytes:
     else:
         _message_panel(flat[0], "no hand boundary learned")
     for ax, (title, res) in zip(flat[1:], results):
-        _draw_trajectory(ax, model, res, f"{title} — {_result_caption(res)}", legend=True, compact=True)
+        _draw_trajectory(ax, model, res, f"{title}\n{_result_caption(res)}", legend=True, compact=True)
     if len(flat) > 1:
         handles, labels = [], []
         for ax in flat[1:]:
@@ -617,8 +619,8 @@ def overview_png(model, results: list[tuple[str, dict]], path=None) -> bytes:
                 if lab not in labels:
                     handles.append(h)
                     labels.append(lab)
-        fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False,
-                   bbox_to_anchor=(0.5, -0.04))
+        fig.legend(handles, labels, loc="upper center", ncol=4, fontsize=8, frameon=False,
+                   bbox_to_anchor=(0.5, 0.0))
     for ax in flat[n:]:
         ax.axis("off")
     fig.tight_layout()
