@@ -33,7 +33,6 @@ import numpy as np  # noqa: E402
 
 from service.testing import LiveServer  # noqa: E402
 
-SMALL_BUDGET = {"babble_steps": 1500, "explore2_steps": 100, "explore3_steps": 100}
 TARGETS = [{"0": 1.3, "1": 0.6}, {"2": 0.5}]
 
 
@@ -121,7 +120,6 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=10.0, help="seconds of load (bounded)")
     p.add_argument("--data-dir", default=None, help="serve this data directory (default: a temporary one)")
     p.add_argument("--model-id", default=None, help="plan with this ready model instead of learning one")
-    p.add_argument("--full-budget", action="store_true", help="learn with the default protocol budget")
     a = p.parse_args()
     if not 0 < a.duration <= 600:
         raise SystemExit("--duration must be in (0, 600] seconds")
@@ -132,7 +130,7 @@ def main() -> None:
             learn_s = 0.0
             model_id = a.model_id
             if model_id is None:
-                model_id, learn_s = learn(srv.url, None if a.full_budget else SMALL_BUDGET)
+                model_id, learn_s = learn(srv.url, None)  # the default protocol (fitting dominates its time)
             out = run_load(srv.url, model_id, a.clients, a.duration)
             out["learn_s"] = round(learn_s, 2)
             out["model_id"] = model_id

@@ -122,26 +122,29 @@ done
 curl -fsS "$BASE_URL/healthz" >/dev/null || { "${PODMAN[@]}" logs "$NAME" | tail -30 >&2; die "/healthz never answered"; }
 log "/healthz ok; /readyz $(curl -fsS "$BASE_URL/readyz")"
 
-# learn (small budget) -> poll -> rollout (plans and executes inside the container) -> plan from the rollout's start
-"$PYTHON" - "$BASE_URL" <<'PY' || { "${PODMAN[@]}" logs "$NAME" | tail -40 >&2; die "learn/plan check failed"; }
+# the start state of the paper scene (reset with seed 0), from the library inside the image itself
+STATE=$("${PODMAN[@]}" exec "$NAME" python -c '
+import json
+from planshift.world import World
+o = World("paper").reset(seed=0)
+print(json.dumps({"observation": o.y.tolist(), "joints": o.theta.tolist()}))')
+
+# learn -> poll -> plan (hand to [1.3, 0.6] from the start state) -> rollout (plans and executes inside)
+"$PYTHON" - "$BASE_URL" "$STATE" <<'PY' || { "${PODMAN[@]}" logs "$NAME" | tail -40 >&2; die "learn/plan check failed"; }
 import json, sys, time, urllib.error, urllib.request
 
-base = sys.argv[1]
+base, state = sys.argv[1], json.loads(sys.argv[2])
 
-def call(method, path, body=None, ok=(200, 201, 202)):
+def call(method, path, body=None):
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(base + path, data=data, method=method, headers={"Content-Type": "application/json"})
     try:
         with urllib.request.urlopen(req, timeout=300) as r:
             return r.status, json.loads(r.read() or b"null")
     except urllib.error.HTTPError as e:
-        body = e.read().decode(errors="replace")
-        if e.code in ok:
-            return e.code, json.loads(body)
-        raise SystemExit(f"{method} {path} -> {e.code}: {body}")
+        raise SystemExit(f"{method} {path} -> {e.code}: {e.read().decode(errors='replace')}")
 
-budget = {"babble_steps": 1500, "explore2_steps": 100, "explore3_steps": 100}
-status, started = call("POST", "/v1/models", {"scene": "paper", "seed": 0, "budget": budget})
+status, started = call("POST", "/v1/models", {"scene": "paper", "seed": 0})
 assert status == 202, status
 t0 = time.time()
 while True:
@@ -154,21 +157,20 @@ while True:
 if job["state"] != "succeeded":
     raise SystemExit(f"learning {job['state']}: {job.get('error')}")
 _, model = call("GET", f"/v1/models/{started['model_id']}")
-print(f"[check] learned {model['id']} in {time.time() - t0:.1f} s: groups {model['summary'].get('groups')}",
+print(f"[check] learned {model['id']} in {time.time() - t0:.1f} s: groups {model['summary']['groups']}",
       file=sys.stderr)
 
-_, roll = call("POST", f"/v1/models/{model['id']}/rollouts", {"target": {"0": 1.3, "1": 0.6}, "seed": 0})
-print(f"[check] rollout hand->[1.3, 0.6]: success={roll['success']} steps={roll['steps']} "
-      f"final_error={roll['final_error']}", file=sys.stderr)
-first = roll["trajectory"][0] if isinstance(roll["trajectory"], list) else None
-obs = (first or {}).get("observation") or (first or {}).get("y")
-joints = (first or {}).get("joints") or (first or {}).get("theta")
-if obs is None or joints is None:
-    raise SystemExit(f"cannot read the start state from the rollout trajectory: {str(first)[:300]}")
-status, plan = call("POST", f"/v1/models/{model['id']}/plans",
-                    {"observation": obs, "joints": joints, "target": {"0": 1.3, "1": 0.6}})
-assert status == 201, status
+target = {"0": 1.3, "1": 0.6}
+status, plan = call("POST", f"/v1/models/{model['id']}/plans", {**state, "target": target})
+assert status == 201 and plan["feasible"], (status, plan)
 print(f"[check] plan {plan['id']}: modes {plan['mode_sequence']}", file=sys.stderr)
+_, step = call("POST", f"/v1/plans/{plan['id']}/step", state)
+assert len(step["dtheta"]) == len(state["joints"]), step
+_, roll = call("POST", f"/v1/models/{model['id']}/rollouts", {"target": target, "seed": 0})
+print(f"[check] rollout hand->[1.3, 0.6]: success={roll['success']} steps={roll['steps']} "
+      f"final_error={roll['final_error']:.4f}", file=sys.stderr)
+if not roll["success"]:
+    raise SystemExit(f"the rollout did not reach the target: {roll.get('reason')}")
 PY
 
 # the container's own health check agrees

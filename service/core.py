@@ -7,6 +7,7 @@ these calls; errors come back as :class:`service.problems.ServiceError` or the l
 """
 from __future__ import annotations
 
+import inspect
 import logging
 import threading
 import time
@@ -106,6 +107,12 @@ class Core:
         self._models = _LRU(settings.model_cache_size)
         self._controllers = _LRU(settings.plan_cache_size)
         self._figures = _LRU(8)
+        # One library call at a time.  The planner keeps CasADi/IPOPT solver objects in a process-wide
+        # cache, and two threads inside one of them crash the whole process (a segfault, reproduced with
+        # four threads planning at once); matplotlib's pyplot is not thread-safe either.  The GIL already
+        # holds this process to about one core, so the lock costs little throughput; for more, run more
+        # replicas behind a balancer, each with its own data directory.
+        self._library_lock = threading.RLock()
         self._rollouts = threading.BoundedSemaphore(settings.max_concurrent_rollouts)
 
     def close(self) -> None:
@@ -224,7 +231,8 @@ class Core:
         assert row.sha256 is not None
         try:
             data = self.store.read_artifact(row.sha256)
-            model = Model.from_bytes(data)
+            with self._library_lock:
+                model = Model.from_bytes(data)
         except (st.ArtifactCorruptError, ModelFormatError) as exc:
             log.error("artifact unreadable", extra={"model_id": row.id, "error": str(exc)})
             raise ServiceError(500, f"the stored model {row.id} cannot be used: {exc}", slug="artifact-corrupt") from None
@@ -253,8 +261,11 @@ class Core:
         model = self.load_model(row)
         from planshift.planner import plan as make_plan
 
-        plan = make_plan(model, observation=observation, joints=joints, target={int(k): v for k, v in target.items()})
-        plan_dict = st.finite_json(plan.to_dict())
+        with self._library_lock:
+            plan = make_plan(model, observation=observation, joints=joints,
+                             target={int(k): v for k, v in target.items()})
+            plan_dict = st.finite_json(plan.to_dict())
+            controller = self._new_controller(model, plan)
         if not plan_dict.get("feasible", True):
             raise ServiceError(422, plan_dict.get("reason") or "the planner found no feasible plan",
                                slug="unreachable-target", reason=plan_dict.get("reason"))
@@ -263,7 +274,7 @@ class Core:
             prow = self.store.create_plan(model_id=model_id, request=request, plan=plan_dict)
         except st.ConflictError as exc:  # deleted while we planned
             raise ServiceError(409, str(exc), slug="model-not-ready") from None
-        self._controllers.put(prow.id, self._new_controller(model, plan))
+        self._controllers.put(prow.id, controller)
         return prow
 
     def get_plan(self, plan_id: str) -> st.PlanRow:
@@ -289,12 +300,13 @@ class Core:
 
             model = self.load_model(row)
             req = prow.request
-            plan = make_plan(model, observation=req["observation"], joints=req["joints"],
-                             target={int(k): v for k, v in req["target"].items()})
-            entry = self._new_controller(model, plan)
+            with self._library_lock:
+                plan = make_plan(model, observation=req["observation"], joints=req["joints"],
+                                 target={int(k): v for k, v in req["target"].items()})
+                entry = self._new_controller(model, plan)
             self._controllers.put(plan_id, entry)
         lock, controller = entry
-        with lock:
+        with lock, self._library_lock:
             out = controller.step(observation, joints)
         return st.finite_json(dict(out))
 
@@ -314,9 +326,10 @@ class Core:
             from planshift.control import rollout
 
             model = self.load_model(row)
-            kwargs: dict[str, Any] = {"target": {int(k): v for k, v in target.items()}, "seed": seed}
-            kwargs["max_steps"] = max_steps or s.max_rollout_steps
-            result = rollout(model, **kwargs)
+            default = inspect.signature(rollout).parameters["max_steps"].default  # `planshift run`'s
+            steps = min(max_steps or default, s.max_rollout_steps)
+            with self._library_lock:
+                result = rollout(model, target={int(k): v for k, v in target.items()}, seed=seed, max_steps=steps)
         finally:
             self._rollouts.release()
         return st.finite_json(dict(result))
@@ -328,6 +341,8 @@ class Core:
         if png is None:
             from planshift.figures import boundaries_png
 
-            png = boundaries_png(self.load_model(row))
+            model = self.load_model(row)
+            with self._library_lock:
+                png = boundaries_png(model)
             self._figures.put(key, png)
         return png

@@ -172,18 +172,21 @@ def test_client_end_to_end(server):
         assert model.id in [m.id for m in c.models.list().items]
 
         world = World("paper")
-        obs = world.reset(seed=1)
+        obs = start = world.reset(seed=1)
         plan = c.plans.create(model.id, observation=obs.y, joints=obs.theta, target={0: 1.3, 1: 0.6})
         assert isinstance(plan, pc.Plan) and plan.feasible and c.plans.get(plan.id).plan == plan.plan
-        for _ in range(400):
+        plan_steps = 0
+        for _ in range(700):
             step = c.plans.step(plan.id, observation=obs.y, joints=obs.theta)
             if step.done:
                 break
             obs = world.step(step.dtheta)
-        assert step.done
+            plan_steps += 1
+        assert step.done and step.raw["success"]
 
-        roll = c.rollouts.create(model.id, target={2: 0.5}, seed=0)
-        assert isinstance(roll, pc.Rollout) and roll.success and roll.steps > 0
+        roll = c.rollouts.create(model.id, target={0: 1.3, 1: 0.6}, seed=1)
+        assert isinstance(roll, pc.Rollout) and roll.success and roll.steps == plan_steps
+        assert roll.trajectory[0] == pytest.approx(start.y.tolist())
 
         with pytest.raises(pc.UnreachableTargetError) as e:
             c.plans.create(model.id, observation=obs.y, joints=obs.theta, target={3: 3.0})

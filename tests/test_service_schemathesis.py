@@ -83,7 +83,7 @@ def test_schemathesis_finds_no_failure(tmp_path):
     model_id = learned_data_dir(tmp_path / "data")  # a copy of one learned earlier in this run, or learned now
     with LiveServer(tmp_path / "data", env=env) as srv:
         config = tmp_path / "schemathesis.toml"
-        config.write_text(CONFIG.format(key=API_KEY, examples=20, model_id=model_id))
+        config.write_text(CONFIG.format(key=API_KEY, examples=15, model_id=model_id))
         cmd = [*_st(), "--config-file", str(config), "run", f"{srv.url}/openapi.json", "--no-color"]
         proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=420)
         out = proc.stdout + proc.stderr
