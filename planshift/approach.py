@@ -25,7 +25,7 @@ import numpy as np
 def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and radius of a disc enclosing every observed contact, moved to the object's position."""
     pts = b.contacts_now(y[b.pushed_cols], model.maps[b.pushed])
-    lo, hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
+    lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
     c = 0.5 * (lo + hi)  # the faces' midpoint: one face usually holds most contacts
     return c, float(np.max(np.linalg.norm(np.clip(pts, lo, hi) - c, axis=1)))
 

@@ -150,7 +150,7 @@ class Controller:
         b = m.boundary_between(tip, chain[k + 1])
         # Alg. II (b): the via point moves with the object it is on (k† from the current y)
         point = np.asarray(v["point"]) + self._object_shift(b, y, v)
-        n = b.normal(point, y[b.pushed_cols])
+        n = np.asarray(v["normal"])
         if self.sub == "route":
             if self.ways is None:
                 if tip == 0:
@@ -177,7 +177,7 @@ class Controller:
         delta = y[b.pushed_cols] - at_plan
         if not np.any(delta):
             return np.zeros(len(b.pusher_cols))
-        return self.model.maps[b.pushed].dlower(np.asarray(v["point"]), at_plan, delta)
+        return self.model.maps[b.pushed].dlower_global(delta)
 
     def _hand_route(self, y, goal):
         m = self.model

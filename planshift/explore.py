@@ -42,8 +42,10 @@ class Explorer:
         scene = self.world.scene
         kept = attempted = 0
         t = 0
+        self._episode = 0
         while t < steps:
             obs = self._reset()
+            self._episode += 1
             self.disc.observe(obs.y, theta=obs.theta, new_episode=True)
             plan = None
             for _ in range(min(scene.episode_length - 1, steps - t)):
@@ -89,23 +91,30 @@ class Explorer:
             lab, parts = b.parts_near(y[b.pushed_cols])
         except PlanshiftError:
             return None
-        # aim where pushes were observed (every contact, moved to the object's position),
-        # preferring contacts that push straight; then onto the boundary curve nearby
+        # aim where pushes were observed (every contact, moved to the object's position);
+        # the push direction and the outward normal come from the observed push
         seen = b.contacts_now(y[b.pushed_cols], m.maps[h])
         if not len(seen):
             return None
-        cands = []
-        for q in seen:
-            n = b.normal(q, y[b.pushed_cols])
-            cands.append((q, n, contact_quality(m, b, q, n, y)))
-        want = self._toward_next(h, y) if deepest and self.rng.random() < 0.8 else 0.0
-        if want:  # step 5: mostly push toward where the next object was seen to start moving
-            cands = [c for c in cands if self._push_sign(h, y, c[0], c[1]) == want] or cands
-        good = [c for c in cands if c[2] > 0.9] or sorted(cands, key=lambda c: -c[2])[:3]
-        p, n, _ = good[self.rng.integers(len(good))]
+        signs = np.sign(b.contact_dv[:, 0])
+        u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
+        straight = np.array([abs(float(ui @ -b.push_normal(m.maps[h], dv))) for ui, dv in zip(u, b.contact_dv)])
+        # Coverage by design: step 3 alternates the push direction from episode to episode
+        # (both faces, so the reach region extends both ways); step 5 pushes toward where
+        # the next object was seen to start moving on odd episodes, and alternates after.
+        toward = self._toward_next(h, y) if deepest else 0.0
+        want = toward if toward and self._episode % 2 == 1 else (1.0 if self._episode % 2 == 0 else -1.0)
+        idx = np.flatnonzero((signs == want) & (straight > 0.9))
+        if not len(idx):
+            idx = np.flatnonzero(signs == want)
+        if not len(idx):
+            idx = np.arange(len(seen))
+        i = int(idx[self.rng.integers(len(idx))])
+        p, sign = seen[i], float(signs[i]) or 1.0
+        n = b.push_normal(m.maps[h], np.array([sign]))
         hand = y[m.groups[0]]
         ways = route(m, hand, p + STAGING * n, object_disc(m, b, y))
-        return {"tip": h, "stage": "pre", "point": p, "normal": n, "boundary": b, "sign": None,
+        return {"tip": h, "stage": "pre", "point": p, "normal": n, "boundary": b, "sign": sign,
                 "deepest": deepest, "lost": 0, "stall": 0, "ways": ways, "best": np.inf, "since": 0}
 
     def _act(self, plan, obs):
@@ -125,8 +134,7 @@ class Explorer:
             r = self.motion.step(y, th, 0, -0.5 * st.hand_step * plan["normal"], allow_touch=frozenset({plan["tip"]}))
             return r.dtheta, None
         tip = plan["tip"]
-        if plan["sign"] is None:
-            plan["sign"] = self._push_sign(tip, y, hand, plan["normal"])
+        if plan.get("anchor") is None:
             plan["anchor"] = {m.pusher_of(tip): (hand.copy(), y[m.groups[tip]].copy())}
         mag = PUSH_STEP * self.rng.uniform(0.7, 1.0)
         dy = plan["sign"] * mag * np.ones(len(m.groups[tip]))

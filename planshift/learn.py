@@ -21,7 +21,7 @@ from planshift.babble import babble
 from planshift.errors import InvalidInputError, PlanshiftError
 from planshift.explore import Explorer
 from planshift.learned import Boundary
-from planshift.maps import GroupMap, KinematicMap
+from planshift.maps import GroupMap, Kinematics
 from planshift.model import Model, Settings
 from planshift.modes import ModeDiscovery
 from planshift.reach import ReachDatabase, TransitionTracker
@@ -116,7 +116,7 @@ def learn(scene: "Scene | dict | str" = "paper", *, seed: int = 0, budget=None,
     report("explore3", (budget.babble_steps + budget.explore2_steps) / total)
     ex = Explorer(world, model, disc, rng)
     keep3 = ex.run(budget.explore3_steps, deepest=True)
-    model = _fit(scene, seed, settings, disc, model, refit_boundaries=False)
+    model = _fit(scene, seed, settings, disc, model, refit_boundaries="new")
     model.reach = _reach(model)
     timings["explore3_s"] = time.perf_counter() - t0
 
@@ -129,15 +129,13 @@ def learn(scene: "Scene | dict | str" = "paper", *, seed: int = 0, budget=None,
     return model
 
 
-def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refit_boundaries: bool = True) -> Model:
+def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refit_boundaries: "bool | str" = True) -> Model:
     """Mappings and boundaries from everything the discovery has stored."""
     groups = disc.groups_
     hand = groups[0]
     data = disc.all_data()
-    moved = np.any(np.abs(data["y"][:, hand] - data["y_prev"][:, hand]) > disc.thresholds_[hand], axis=1)
-    free = moved & (data["mode"] == disc.tip_mode(0))  # θ → hand from steps where nothing else moved
-    kin = KinematicMap().fit(data["theta_prev"][free], data["theta"][free], data["y_prev"][free][:, hand],
-                             data["y"][free][:, hand])
+    ok = np.all(np.isfinite(data["theta"]), axis=1)  # the hand is a function of θ in every mode
+    kin = Kinematics().fit(data["theta"][ok], data["y"][ok][:, hand])
     maps: dict[int, GroupMap] = {}
     for h in range(1, len(groups)):
         p = disc.pushers_[h]
@@ -147,19 +145,23 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
         md = disc.mode_data(mode)
         if len(md["y"]) < 5:
             continue
-        maps[h] = GroupMap().fit(md["y_prev"][:, groups[p]], md["y"][:, groups[p]],
-                                 md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
+        maps[h] = GroupMap().fit_steps(md["y_prev"][:, groups[p]], md["y"][:, groups[p]],
+                                       md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
     boundaries = dict(prev.boundaries) if prev is not None else {}
     if refit_boundaries:
         for (lo, up), bd in disc.B_.items():
             if bd.n_upper < 5 or bd.n_lower < 5 or bd.pushed not in maps:
                 continue
+            if refit_boundaries == "new" and (bd.pusher, bd.pushed) in boundaries:
+                continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
             svm = BoundarySVM(random_state=seed).fit(bd.x, bd.d)
             F = svm.decision_function(bd.x)
             nl = len(groups[bd.pusher])
             b = Boundary(lower=lo, upper=up, pusher=bd.pusher, pushed=bd.pushed,
                          pusher_cols=list(bd.columns[:nl]), pushed_cols=list(bd.columns[nl:]), svm=svm,
                          f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
+            md = disc.mode_data(up)
+            b.set_contacts(md["y_prev"], md["y"])
             b.fit_curves(bd.x, bd.d, n_nodes=settings.n_nodes)
             boundaries[(bd.pusher, bd.pushed)] = b
     return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps,

@@ -35,7 +35,10 @@ class Boundary:
     curve_errors: dict[str, str] = field(default_factory=dict)
     contacts: dict[str, np.ndarray] = field(default_factory=dict)  # mode-j pusher positions per bin
     contact_x: np.ndarray | None = None  # every mode-j sample x = [pusher; pushed]
+    contact_dv: np.ndarray | None = None  # the pushed group's displacement in that step
+    contact_du: np.ndarray | None = None  # the pusher's displacement in that step
     _fc: object = None
+    uid: str = field(default_factory=lambda: __import__("uuid").uuid4().hex)  # solver-cache key
 
     # -- F on x = [y(pusher); y(pushed)] ---------------------------------------------
     def x_of(self, y: np.ndarray) -> np.ndarray:
@@ -56,7 +59,8 @@ class Boundary:
     def fit_curves(self, X: np.ndarray, d: np.ndarray, *, n_nodes: int = 9, min_points: int = 4) -> None:
         """Fit z_ij(s) for every bin of the pushed group that holds enough mode-j data (III.21–III.24)."""
         nl = len(self.pusher_cols)
-        self.contact_x = X[d < 0].copy()
+        if self.contact_x is None:
+            self.contact_x = X[d < 0].copy()
         upper = X[:, nl:]
         labels = np.array([bin_label(u, self.bin_width) for u in upper])
         for lab in sorted(set(labels[d < 0])):
@@ -90,7 +94,7 @@ class Boundary:
         """
         centre = bin_centre(lab, self.bin_width)
         delta = np.asarray(y_pushed_now, float).reshape(-1) - centre
-        return np.asarray(point, float) + group_map.dlower(point, centre, delta)
+        return np.asarray(point, float) + group_map.dlower_global(delta)
 
     def contacts_now(self, y_pushed_now: np.ndarray, group_map) -> np.ndarray:
         """Every observed contact, moved to where the pushed group is now with the mapping (III.11)."""
@@ -98,11 +102,30 @@ class Boundary:
             return np.empty((0, len(self.pusher_cols)))
         nl = len(self.pusher_cols)
         now = np.asarray(y_pushed_now, float).reshape(-1)
-        # a local mapping does not extrapolate far: use contacts seen within two bins
-        near = self.contact_x[np.linalg.norm(self.contact_x[:, nl:] - now, axis=1) <= 2 * self.bin_width]
-        if len(near) < 5:
-            near = self.contact_x[np.argsort(np.linalg.norm(self.contact_x[:, nl:] - now, axis=1))[:5]]
-        return np.array([x[:nl] + group_map.dlower(x[:nl], x[nl:], now - x[nl:]) for x in near])
+        # moved with the mapping's global linear fit: a local Jacobian extrapolates badly
+        # over the long shifts between where a contact was seen and where the object is now
+        return np.array([x[:nl] + group_map.dlower_global(now - x[nl:]) for x in self.contact_x])
+
+    def supported(self, x: np.ndarray, radius: float = 0.08) -> bool:
+        """Is there observed contact data within ``radius`` of x?  Where there is none, F
+        extrapolates, and Algorithm I must not steer by its gradient."""
+        if self.contact_x is None or not len(self.contact_x):
+            return False
+        return bool(np.min(np.linalg.norm(self.contact_x - np.ravel(x), axis=1)) <= radius)
+
+    def set_contacts(self, y_prev: np.ndarray, y: np.ndarray) -> None:
+        """Store the steps of mode j: where the pusher touched, and how both moved."""
+        self.contact_x = np.hstack([y[:, self.pusher_cols], y[:, self.pushed_cols]])
+        self.contact_du = y[:, self.pusher_cols] - y_prev[:, self.pusher_cols]
+        self.contact_dv = y[:, self.pushed_cols] - y_prev[:, self.pushed_cols]
+
+    def push_normal(self, group_map, dv: np.ndarray) -> np.ndarray:
+        """Outward contact normal for a push that moves the pushed group by ``dv``: −P⁺dv, unit.
+
+        Taken from the observed push, not from ∇F, which extrapolates where contacts are few.
+        """
+        d = group_map.dlower_global(np.sign(dv))
+        return -d / (np.linalg.norm(d) + 1e-12)
 
     def normal(self, point: np.ndarray, y_pushed: np.ndarray) -> np.ndarray:
         """Unit ∇F in the pusher's space at ``point``: it points to the lower mode's side."""
@@ -146,6 +169,8 @@ class Boundary:
             "curve_errors": dict(self.curve_errors),
             "contacts": dict(self.contacts),
             "contact_x": self.contact_x if self.contact_x is not None else np.empty((0, 0)),
+            "contact_du": self.contact_du if self.contact_du is not None else np.empty((0, 0)),
+            "contact_dv": self.contact_dv if self.contact_dv is not None else np.empty((0, 0)),
         }
 
     @classmethod
@@ -158,4 +183,6 @@ class Boundary:
         b.curve_errors = dict(t.get("curve_errors", {}))
         b.contacts = {lab: np.asarray(v, float) for lab, v in t.get("contacts", {}).items()}
         b.contact_x = np.asarray(t["contact_x"], float) if "contact_x" in t else None
+        b.contact_du = np.asarray(t["contact_du"], float) if "contact_du" in t else None
+        b.contact_dv = np.asarray(t["contact_dv"], float) if "contact_dv" in t else None
         return b

@@ -16,7 +16,7 @@ import numpy as np
 from planshift import modelio
 from planshift.errors import ModelFormatError
 from planshift.learned import Boundary
-from planshift.maps import GroupMap, KinematicMap
+from planshift.maps import GroupMap, Kinematics
 from planshift.modes import ModeDiscovery
 from planshift.reach import ReachDatabase
 from planshift.scene import Scene, parse_scene
@@ -28,7 +28,7 @@ class Settings:
 
     bin_width: float = 0.1        # III-E / III-F: bins of an upper group's observation (the paper's 0.1)
     s_step: float = 1.0           # III-F: discretised boundary parameter (one per node)
-    reach_radius: float = 0.04    # R_r of III.29–III.30
+    reach_radius: float = 0.05    # R_r of III.29–III.30 (two exploratory push steps)
     hand_step: float = 0.02       # β of Alg. II (c)-i in the hand's planning space
     object_step: float = 0.015    # β in an object's planning space
     n_nodes: int = 9              # L + 1 nodes per boundary curve (the paper's L = 9 gives 9 nodes here)
@@ -47,7 +47,7 @@ class Model:
     seed: int
     settings: Settings
     discovery: ModeDiscovery
-    kin: KinematicMap
+    kin: Kinematics
     maps: dict[int, GroupMap]
     boundaries: dict[tuple[int, int], Boundary]
     reach: ReachDatabase
@@ -144,7 +144,7 @@ class Model:
                 seed=int(t["seed"]),
                 settings=Settings.from_tree(t["settings"]),
                 discovery=ModeDiscovery.from_arrays(t["discovery"]),
-                kin=KinematicMap.from_arrays(t["kin"]),
+                kin=Kinematics.from_arrays(t["kin"]),
                 maps={int(g): GroupMap.from_arrays(m) for g, m in t["maps"].items()},
                 boundaries={tuple(int(x) for x in k.split("-")): Boundary.from_tree(b) for k, b in t["boundaries"].items()},
                 reach=ReachDatabase.from_arrays(t["reach"]["meta"], t["reach"]["arrays"]),

@@ -78,13 +78,13 @@ class ChainMotion:
             d_low = L.maps[upper].dlower(g[lower], g[upper], dy[upper])
             if anchors and lower in anchors:
                 a, qa = anchors[lower]
-                expected = a + L.maps[upper].dlower(a, qa, g[upper] + dy[upper] - qa)
+                expected = a + L.maps[upper].dlower_global(g[upper] + dy[upper] - qa)
                 err = expected - g[lower] - d_low
                 u = d_low / (np.linalg.norm(d_low) + 1e-12)
                 d_low = d_low + 0.5 * (err - (err @ u) * u)
             if keep:  # keep the contact of this link (boundary below the upper group)
                 b = L.boundary_between(lower, upper)
-                if b is not None:
+                if b is not None and b.supported(b.x_of(y)):
                     x = b.x_of(y)
                     n_lo = len(b.pusher_cols)
                     shift = np.concatenate([np.zeros(n_lo), dy[upper]])

@@ -151,89 +151,93 @@ def _fmt(v) -> str:
 
 
 def _via_points(model, y, chain, g, goal):
-    via, predicted = [], []
-    cur = {k: y[model.groups[k]].copy() for k in chain}
-    for k, (pusher, pushed) in enumerate(zip(chain, chain[1:])):
+    """Via points from the top of the chain down (Alg. II (b), our choice of face).
+
+    The face of group k+1 that group k must touch is the one whose observed pushes move
+    k+1 toward its own next subgoal — the target for the tip, else the next via point.
+    So the last link is decided first.  Each point is an observed contact moved to the
+    object's present position (III.11), then projected onto F = 0 by an NLP.
+    """
+    links = list(zip(chain, chain[1:]))
+    nxt_goal = goal
+    points: dict[int, tuple] = {}
+    for k in range(len(links) - 1, -1, -1):
+        pusher, pushed = links[k]
         b = model.boundary_between(pusher, pushed)
-        if b is None:
+        if b is None or not b.curves or pushed not in model.maps:
             raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}")
+        want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
-        point, info = via_point(model, b, y, s_label, cur[pusher])
+        point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want)
+        points[k] = (point, info)
+        nxt_goal = point
+    via, predicted = [], []
+    for k, (pusher, pushed) in enumerate(links):
+        point, info = points[k]
+        start = y[model.groups[pusher]] if k == 0 else points[k - 1][0] * 0 + y[model.groups[pusher]]
         via.append({"boundary": [pusher, pushed], "point": point.tolist(), **info})
         predicted.append({"mode": model.mode_groups(model.tip_mode(pusher)), "group": pusher,
-                          "from": cur[pusher].tolist(), "to": point.tolist(),
-                          "length": float(np.linalg.norm(point - cur[pusher]))})
-        if k + 1 < len(chain) - 1:  # where the pushed group will be when it meets the next one
-            cur[pushed] = cur[pushed]
+                          "from": start.tolist(), "to": point.tolist(),
+                          "length": float(np.linalg.norm(point - start))})
     tip = chain[-1]
-    predicted.append({"mode": model.mode_groups(model.tip_mode(tip)), "group": tip, "from": cur[tip].tolist(),
-                      "to": goal.tolist(), "length": float(np.linalg.norm(goal - cur[tip]))})
+    predicted.append({"mode": model.mode_groups(model.tip_mode(tip)), "group": tip,
+                      "from": y[model.groups[tip]].tolist(), "to": np.asarray(goal).tolist(),
+                      "length": float(np.linalg.norm(np.asarray(goal) - y[model.groups[tip]]))})
     return via, predicted
 
 
-def via_point(model, b, y, s_label: str, pusher_now: np.ndarray) -> tuple[np.ndarray, dict]:
-    """The via point on boundary ``b`` for the pushed group's current value (Alg. II (b)).
+def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarray) -> tuple[np.ndarray, dict]:
+    """The via point on boundary ``b`` that pushes the pushed group in direction ``want``.
 
-    The discrete candidate z(s_d) of the chosen cell (component, s index) on the curve of the
-    nearest bin is moved to the object's position (the mapping, III.11) and refined by an NLP:
-    min ‖p − y_pusher‖² + w‖p − z(s) − shift‖²  s.t.  F([p; y_pushed]) = 0,  s in the cell.
+    Candidates are the observed contacts whose push moved the pushed group that way and
+    pushed straight (pusher motion along the push), moved to the pushed group's present
+    position; the one nearest their median (mid-face, away from corners) is refined by
+    min ‖p − p₀‖² s.t. F([p; y_pushed]) = 0 — the via point on the SVM boundary.
     """
     y_pushed = y[b.pushed_cols]
-    lab, parts = b.parts_near(y_pushed)
-    comp, _, s_idx = s_label.partition(":")
-    c = int(comp[1:]) if comp.startswith("c") and comp[1:].isdigit() else 0
-    c = min(c, len(parts) - 1)
-    part = parts[c]
-    L = getattr(part, "n_segments", 0)
-    s_d = float(np.clip(float(s_idx or 0) * model.settings.s_step, 0, L)) if L else 0.0
-    z = np.asarray(part.z(s_d), float).reshape(-1)
-    shift = b.transfer(z, lab, y_pushed, model.maps[b.pushed]) - z
-    info = {"bin": lab, "component": c, "s_discrete": s_d, "pushed_at_plan": y_pushed.tolist()}
-    if L == 0:  # a point boundary: the refinement is the root of F on the line
-        p = z + shift
-        info["s"] = 0.0
-        info["refined"] = False
-        return p, info
-    lo, hi = max(0.0, s_d - 0.5 * model.settings.s_step), min(float(L), s_d + 0.5 * model.settings.s_step)
+    gmap = model.maps[b.pushed]
+    seen = b.contacts_now(y_pushed, gmap)
+    signs = np.sign(b.contact_dv)
+    match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
+    if not np.any(match):
+        raise UnreachableTargetError("no push in the needed direction was ever observed")
+    n_out = b.push_normal(gmap, np.sign(want) if np.any(want) else signs[match][0])
+    u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
+    straight = np.abs(u @ -n_out) > 0.9 if seen.shape[1] > 1 else np.ones(len(seen), bool)
+    cand = seen[match & straight] if np.any(match & straight) else seen[match]
+    p0 = cand[np.argmin(np.linalg.norm(cand - np.median(cand, axis=0), axis=1))]
+    info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
+            "contacts": int(len(cand))}
     try:
-        s_opt, p = _refine(model, b, lab, c, part, pusher_now, y_pushed, shift, (lo, hi), s_d)
-        info.update({"s": s_opt, "refined": True})
+        p = _project(model, b, p0, y_pushed)
+        info["refined"] = True
     except SolverError as exc:
-        p = z + shift
-        info.update({"s": s_d, "refined": False, "solver": exc.status})
-    n = b.normal(p, y_pushed)
-    info["normal"] = n.tolist()
-    info["contact_quality"] = round(contact_quality(model, b, p, n, y), 4)
+        p = p0
+        info.update({"refined": False, "solver": exc.status})
+    if np.linalg.norm(p - p0) > 2 * model.settings.reach_radius:
+        p, info["refined"] = p0, False  # F = 0 is far from every observed contact here: trust the data
+    info["contact_quality"] = round(contact_quality(model, b, p, n_out, y), 4)
     return p, info
 
 
 _SOLVERS: dict = {}
 
 
-def _refine(model, b, lab, c, part, pusher_now, y_pushed, shift, bounds, s0):
-    key = (id(b), lab, c)
+def _project(model, b, p0, y_pushed):
+    """Nearest point to p0 on F([p; y_pushed]) = 0 (CasADi/IPOPT, one solver per boundary)."""
+    key = (b.uid, "project")
     if key not in _SOLVERS:
         dim = len(b.pusher_cols)
-        s = ca.SX.sym("s")
         p = ca.SX.sym("p", dim)
-        prm = ca.SX.sym("prm", dim + len(b.pushed_cols) + dim)  # pusher now, pushed now, shift
-        hand, q, sh = prm[:dim], prm[dim:dim + len(b.pushed_cols)], prm[dim + len(b.pushed_cols):]
+        prm = ca.SX.sym("prm", dim + len(b.pushed_cols))
         F = b.casadi()
-        z = part.z_casadi(s) + sh
-        obj = ca.sumsqr(p - hand) + 50.0 * ca.sumsqr(p - z)
-        g = F(ca.vertcat(p, q)) / b.f_range
-        nlp = {"x": ca.vertcat(s, p), "p": prm, "f": obj, "g": g}
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 60,
-                "ipopt.tol": 1e-8}
+        nlp = {"x": p, "p": prm, "f": ca.sumsqr(p - prm[:dim]),
+               "g": F(ca.vertcat(p, prm[dim:])) / b.f_range}
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 50}
         _SOLVERS[key] = ca.nlpsol(f"via_{len(_SOLVERS)}", "ipopt", nlp, opts)
     solver = _SOLVERS[key]
-    z0 = np.asarray(part.z(s0), float).reshape(-1) + shift
-    dim = len(z0)
-    res = solver(x0=np.concatenate([[s0], z0]), p=np.concatenate([pusher_now, y_pushed, shift]),
-                 lbx=np.concatenate([[bounds[0]], -np.inf * np.ones(dim)]),
-                 ubx=np.concatenate([[bounds[1]], np.inf * np.ones(dim)]), lbg=0.0, ubg=0.0)
+    res = solver(x0=p0, p=np.concatenate([p0, y_pushed]), lbg=0.0, ubg=0.0)
     status = solver.stats()["return_status"]
     if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
         raise SolverError(f"via-point NLP did not converge: {status}", solver="ipopt", status=status)
-    x = np.asarray(res["x"], float).reshape(-1)
-    return float(x[0]), x[1:]
+    return np.asarray(res["x"], float).reshape(-1)
