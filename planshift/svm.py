@@ -14,15 +14,26 @@ boundary that the boundary-curve (III-E) and via-point (III-G) NLPs use through
 
 What we add to the paper, and why:
 
-* **Speed** -- only the points that can matter are given to the QP
-  (stratified, class-balanced importance sampling by distance to the other
-  mode, :mod:`planshift.svm_reduce`); a dense QP on all of B_ij costs O(n^3).
+* **Speed** -- a dense kernel QP on all of B_ij costs O(n^3).  Only points
+  with margin d_k F(a_k) < 1 carry dual weight, so with more than
+  ``max_points`` points the QP is solved in rounds on a working set
+  (:mod:`planshift.svm_reduce`): a stratified, class-balanced importance
+  sample first, then the points the previous F puts inside the margin, plus a
+  few weighted anchors.  When everything that can carry weight fits, the
+  answer is *certified* optimal for the paper's QP on all points
+  (``reduction_["certified"]``); otherwise it is the QP of an unbiased,
+  importance-weighted subsample, and ``reduction_`` says how many left-out
+  points still violate their margin.
 * **Unbalanced modes** -- ``class_weight="balanced"`` puts c = n / (2 n_class)
-  into the diagonal 1/(nu c_k) of Q, so each mode weighs the same in the loss.
+  into the diagonal 1/(nu c_k) of Q, so each mode weighs the same in the loss
+  however few mode-j points there are (unweighted, the paper's plain LSVM lost
+  4-6 points of balanced accuracy on the shell sets).
 * **sigma, nu** -- chosen by held-out balanced accuracy
   (:mod:`planshift.svm_select`) unless given.
 * **Scaling** -- features are centred and divided by one common length
   (:mod:`planshift.svm_kernel`); sigma is in those scaled units.
+* **Offset** -- III.12 as printed has no offset, but III.10's e e^T term is
+  exactly the LSVM offset; F includes it (:mod:`planshift.svm_qp`).
 """
 from __future__ import annotations
 

@@ -26,6 +26,10 @@ SLACK = 0.1             # candidates: margin < 1 + SLACK under the previous F
 ANCHOR_FRACTION = 0.1   # share of the budget for anchors beyond the margin
 # Round 0 only ranks points for round 1: it may stop at a looser KKT residual.
 ROUND0_KKT_TOL = 1e-2
+# A refinement that would change at most this share of the working set (and
+# keep its weights) is not worth another QP.  0: only an identical set stops
+# the rounds early (larger values were measured to save nothing).
+SETTLE_FRACTION = 0.0
 
 
 @dataclass
@@ -135,6 +139,18 @@ def _transfer(ws_old: WorkingSet, w_old: np.ndarray, ws_new: WorkingSet) -> np.n
     init[common] = (w_old[pos[common]] / ws_old.multiplicity[pos[common]]
                     * ws_new.multiplicity[common])
     return init
+
+
+def _settled(ws: WorkingSet, ws_new: WorkingSet) -> bool:
+    """True when ws_new differs from ws in at most SETTLE_FRACTION of its points.
+
+    Points present in both must keep their weights (else the QP changed).
+    """
+    common, ia, ib = np.intersect1d(ws.index, ws_new.index, assume_unique=True, return_indices=True)
+    if not np.allclose(ws.multiplicity[ia], ws_new.multiplicity[ib], rtol=1e-12, atol=0.0):
+        return False
+    changed = len(ws.index) + len(ws_new.index) - 2 * len(common)
+    return changed <= SETTLE_FRACTION * len(ws.index)
 
 
 def _fit_all(S, d, c, sigma, nus, bias_scale, opts) -> list[DualFit]:
@@ -256,9 +272,8 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
                 w = sol.w
                 continue  # sol now passes is_optimal (or solve raised)
             ws_new = refine_working_set(m, d, int(max_points), key, slack, ANCHOR_FRACTION)
-            if good and np.array_equal(ws_new.index, ws.index) and np.array_equal(
-                    ws_new.multiplicity, ws.multiplicity):
-                break  # settled: the same QP again would give the same answer
+            if good and _settled(ws, ws_new):
+                break  # settled: the next QP would be (almost) the same one
             Kw = gaussian_kernel(S[ws_new.index], S[ws_new.index], sigma)
             sol = solve_lsvm_dual(Kw, d[ws_new.index], c[ws_new.index] * ws_new.multiplicity, nu,
                                   bias_scale=bias_scale, initvals=_transfer(ws, w, ws_new),

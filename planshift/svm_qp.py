@@ -163,16 +163,16 @@ class LSVMSolution:
     (True, 'solved')
     """
 
-    w: np.ndarray
-    status: str
-    iterations: int
-    polished: bool
-    objective: float
-    primal_residual: float
-    dual_residual: float
-    complementarity: float
-    natural_residual: float
-    solve_time: float
+    w: np.ndarray = field(repr=False)
+    status: str = ""
+    iterations: int = 0
+    polished: bool = False
+    objective: float = 0.0
+    primal_residual: float = 0.0
+    dual_residual: float = 0.0
+    complementarity: float = 0.0
+    natural_residual: float = 0.0
+    solve_time: float = 0.0
     passes: int = 1
     extras: dict = field(default_factory=dict, repr=False)
 

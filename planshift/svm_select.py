@@ -30,6 +30,12 @@ NU_GRID = (1.0, 10.0, 100.0, 1000.0)
 MIN_VALIDATION_POINTS = 4
 DEFAULT_SIGMA = 0.7
 DEFAULT_NU = 100.0
+# Working-set refinement rounds per grid point: ranking the grid needs less
+# than the final fit (which uses planshift.svm_core.ROUNDS).
+SEARCH_ROUNDS = 1
+# One-standard-error rule (the smoothest model within one SE of the best):
+# measured both better and worse than plain best-score on our data sets, so off.
+ONE_SE_RULE = False
 
 
 def balanced_accuracy(d_true: np.ndarray, d_pred: np.ndarray) -> float:
@@ -75,7 +81,8 @@ class Selection:
         ``"validation"``, ``"fixed"`` (both given by the user) or ``"default"``
         (too few points to validate).
     scores : list of dict
-        One row per grid point: sigma, nu, bacc, hinge, n_support, or error.
+        One row per grid point: sigma, nu, bacc, se (its standard error), hinge,
+        n_support -- or error (the OSQP status) when that point failed.
     """
 
     sigma: float
@@ -132,13 +139,14 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                          float(nu) if nu is not None else DEFAULT_NU, "default")
     c_tr = class_weights(d[tr], class_weight)
     c_va = class_weights(d[va], "balanced")  # the score weighs the modes equally
-    rows, best, best_key, last_error = [], None, None, None
+    rows, last_error = [], None
     seed = int(rng.integers(2**63 - 1))
+    n_va = {c: int(np.sum(d[va] == c)) for c in (1, -1)}
     for s in sigmas:
         try:
             fits = fit_dual_path(S[tr], d[tr], c_tr, s, nus, max_points=max_points,
                                  rng=np.random.default_rng(seed), bias_scale=bias_scale,
-                                 solver_options=solver_options)
+                                 solver_options=solver_options, rounds=SEARCH_ROUNDS)
         except SolverError as exc:
             # One bad grid point must not sink the search; it is recorded.
             last_error = exc
@@ -146,13 +154,22 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
             continue
         for v, fit in zip(nus, fits):
             m = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
-            bacc = balanced_accuracy(d[va], np.where(m >= 0, d[va], -d[va]))
+            pred = np.where(m >= 0, d[va], -d[va])
+            recall = {c: float(np.mean(pred[d[va] == c] == c)) for c in (1, -1)}
+            bacc = 0.5 * (recall[1] + recall[-1])
+            # standard error of the balanced accuracy (binomial per class)
+            se = 0.5 * float(np.sqrt(sum(recall[c] * (1 - recall[c]) / n_va[c] for c in (1, -1))))
             hinge = float(np.sum(c_va * np.maximum(0.0, 1.0 - m) ** 2) / np.sum(c_va))
-            rows.append({"sigma": s, "nu": v, "bacc": bacc, "hinge": hinge,
+            rows.append({"sigma": s, "nu": v, "bacc": bacc, "se": se, "hinge": hinge,
                          "n_support": int(len(fit.support))})
-            key = (round(bacc, 12), -hinge, s, -v)
-            if best_key is None or key > best_key:
-                best_key, best = key, (s, v)
-    if best is None:
+    scored = [r for r in rows if "bacc" in r]
+    if not scored:
         raise last_error
+    best = max(scored, key=lambda r: (round(r["bacc"], 12), -r["hinge"], r["sigma"], -r["nu"]))
+    if ONE_SE_RULE:
+        # one-standard-error rule: the smoothest model (smallest nu, then largest
+        # sigma) whose score is within one standard error of the best
+        near = [r for r in scored if r["bacc"] >= best["bacc"] - best["se"]]
+        best = min(near, key=lambda r: (r["nu"], -r["sigma"], -r["bacc"]))
+    best = (best["sigma"], best["nu"])
     return Selection(best[0], best[1], "validation", rows)

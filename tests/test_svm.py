@@ -1,0 +1,252 @@
+"""Boundary SVM (paper III-C): real OSQP and CasADi, no mocks.
+
+What is checked: the zero set of F on a known circle, F against a brute-force
+evaluation of III.12, the KKT conditions of the dual III.9 against an
+independently built Q, dF against finite differences, the CasADi F against the
+NumPy F, the model file round trip, the error cases (one mode, too few points,
+non-finite values, bad labels, the solver not reaching its tolerance), and
+balanced accuracy against scikit-learn's SVC (libsvm) with the same kernel
+width and C on the paper's boundary data.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from planshift.errors import (InvalidInputError, ModelFormatError, NotFittedError,
+                              SolverError)
+from planshift.svm import BoundarySVM
+from planshift.svm_core import class_weights
+from planshift.svm_select import balanced_accuracy, stratified_split
+from planshift.svm_synth import circle_data, paper_like_boundary_data, shell_data
+
+PAPER_NPZ = Path(__file__).resolve().parent / "data" / "paper_boundary_12.npz"
+
+
+@pytest.fixture(scope="module")
+def circle():
+    """Auto-tuned fit on 1500 points split by a circle (centre (0.1, -0.1), R 0.5)."""
+    X, d = circle_data(1500, seed=3)
+    return BoundarySVM(random_state=0).fit(X, d), X, d
+
+
+@pytest.fixture(scope="module")
+def small():
+    """Exact path (n <= max_points): the QP of III.9 on all points."""
+    X, d = paper_like_boundary_data(300, seed=5, mode2_fraction=0.1)
+    return BoundarySVM(sigma=0.7, nu=30.0, max_points=400).fit(X, d), X, d
+
+
+@pytest.fixture(scope="module")
+def reduced():
+    """Working-set path (n > max_points)."""
+    X, d = shell_data(1500, seed=4)
+    return BoundarySVM(sigma=0.7, nu=10.0, max_points=300).fit(X, d), X, d
+
+
+def brute_force_F(svm: BoundarySVM, x: np.ndarray) -> float:
+    """III.12 plus offset, one term at a time, from the stored model arrays."""
+    arr = svm.to_arrays()
+    s = (np.asarray(x, float) - arr["scale_mean"]) / arr["scale_scale"]
+    total = arr["intercept"]
+    for a, c in zip(arr["support_vectors_scaled"], arr["dual_coef"]):
+        total += c * math.exp(-float(np.sum((s - a) ** 2)) / arr["sigma"] ** 2)
+    return total
+
+
+# ----------------------------------------------------------------------- geometry
+def test_zero_set_of_F_lies_on_the_known_circle(circle):
+    svm, _, _ = circle
+    centre, radius = np.array([0.1, -0.1]), 0.5
+    errors = []
+    for phi in np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False):
+        u = np.array([np.cos(phi), np.sin(phi)])
+        f = lambda r: float(svm.decision_function(centre + r * u)[0])  # noqa: E731
+        assert f(0.2) < 0.0 < f(0.8)  # inside mode j (-1), outside mode i (+1)
+        errors.append(abs(brentq(f, 0.2, 0.8, xtol=1e-6) - radius))
+    assert max(errors) < 0.05, f"zero set off the circle by up to {max(errors):.3f}"
+
+
+def test_F_matches_brute_force_evaluation(small, reduced):
+    for svm, X, _ in (small, reduced):
+        rng = np.random.default_rng(7)
+        Q = X[rng.choice(len(X), 8, replace=False)] + rng.normal(0, 0.05, (8, X.shape[1]))
+        F = svm.decision_function(Q)
+        for q, f in zip(Q, F):
+            assert f == pytest.approx(brute_force_F(svm, q), rel=1e-12, abs=1e-12)
+    svm = small[0]
+    one = svm.decision_function(small[1][0])  # a single point as a 1-D array
+    assert one.shape == (1,)
+
+
+def test_dual_solution_satisfies_KKT_of_III9(small):
+    """Rebuild Q = I/(nu c) + D(K + e e^T)D independently and check the optimality conditions."""
+    svm, X, d = small
+    assert svm.reduction_["certified"] and not svm.reduction_["subsampled"]
+    S = (X - svm.scaler_.mean) / svm.scaler_.scale
+    K = np.exp(-((S[:, None, :] - S[None, :, :]) ** 2).sum(-1) / svm.sigma_**2)
+    c = class_weights(d, "balanced")
+    Q = np.diag(1.0 / (svm.nu_ * c)) + d[:, None] * (K + 1.0) * d[None, :]
+    w = np.zeros(len(d))
+    w[svm.support_] = d[svm.support_] * svm.dual_coef_
+    g = Q @ w - 1.0
+    assert np.all(w >= 0.0)
+    assert np.max(np.abs(np.minimum(w, g))) < 1e-3  # natural residual
+    # F = K D w + e^T D w and the margin rule w_k > 0 <=> d_k F < 1
+    F = svm.decision_function(X)
+    assert np.allclose(d * F, g + 1.0 - w / (svm.nu_ * c), atol=1e-9)
+    assert svm.status_.is_optimal(1e-3) and svm.status_.status == "solved"
+    assert set(svm.status_.kkt()) == {"primal", "dual", "complementarity", "natural"}
+
+
+def test_reduced_fit_reports_its_working_set(reduced):
+    svm, X, d = reduced
+    rep = svm.reduction_
+    assert rep["n_points"] == len(d) and rep["n_working"] <= 300
+    assert rep["n_support"] == len(svm.dual_coef_) > 0
+    assert svm.status_.is_optimal(svm.kkt_tol)
+    if rep["certified"]:
+        assert rep["left_out_violating"] == 0
+    # support vectors are training rows, in original units
+    assert np.array_equal(svm.support_vectors_, X[svm.support_])
+
+
+# ----------------------------------------------------------------------- derivatives
+def test_gradient_matches_finite_differences(small, circle):
+    for svm, X, _ in (small, circle):
+        rng = np.random.default_rng(11)
+        P = X[rng.choice(len(X), 6, replace=False)] + rng.normal(0, 0.02, (6, X.shape[1]))
+        G = svm.gradient(P)
+        h = 1e-6
+        for p, g in zip(P, G):
+            fd = np.array([(svm.decision_function(p + h * e)[0] - svm.decision_function(p - h * e)[0]) / (2 * h)
+                           for e in np.eye(len(p))])
+            assert np.allclose(g, fd, rtol=1e-5, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+def test_casadi_function_matches_numpy(small, reduced):
+    for svm, X, _ in (small, reduced):
+        rng = np.random.default_rng(2)
+        P = X[rng.choice(len(X), 20, replace=False)] + rng.normal(0, 0.05, (20, X.shape[1]))
+        F = svm.decision_function(P)
+        G = svm.gradient(P)
+        for kind in ("SX", "MX"):
+            f = svm.casadi_function(symbolic=kind)
+            assert f.size1_out(0) == 1 and f.size2_out(0) == 1
+            got = np.array([float(f(p)) for p in P])
+            assert np.max(np.abs(got - F)) < 1e-9
+        x = ca.SX.sym("x", X.shape[1])
+        jac = ca.Function("J", [x], [ca.jacobian(svm.casadi_expression(x), x)])
+        for p, g in zip(P[:5], G[:5]):
+            assert np.allclose(np.asarray(jac(p)).ravel(), g, rtol=1e-9, atol=1e-9)
+    with pytest.raises(InvalidInputError):
+        small[0].casadi_expression(ca.SX.sym("x", 2))
+
+
+# ----------------------------------------------------------------------- serialisation
+def test_to_arrays_round_trip_npz_and_json(small, tmp_path):
+    svm, X, _ = small
+    arrays = svm.to_arrays()
+    path = tmp_path / "svm.npz"
+    np.savez(path, **arrays)
+    with np.load(path, allow_pickle=False) as z:
+        back = BoundarySVM.from_arrays(dict(z))
+    assert np.array_equal(back.decision_function(X), svm.decision_function(X))
+    text = json.dumps({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in arrays.items()})
+    again = BoundarySVM.from_arrays(json.loads(text))
+    assert np.allclose(again.decision_function(X), svm.decision_function(X), rtol=0, atol=1e-12)
+    assert back.status_ is None and back.sigma_ == svm.sigma_
+    bad = dict(arrays, version=99)
+    with pytest.raises(ModelFormatError):
+        BoundarySVM.from_arrays(bad)
+    with pytest.raises(ModelFormatError):
+        BoundarySVM.from_arrays(dict(arrays, dual_coef=arrays["dual_coef"][:-1]))
+    with pytest.raises(ModelFormatError):
+        BoundarySVM.from_arrays({k: v for k, v in arrays.items() if k != "sigma"})
+    nan = arrays["support_vectors_scaled"].copy()
+    nan[0, 0] = np.nan
+    with pytest.raises(ModelFormatError):
+        BoundarySVM.from_arrays(dict(arrays, support_vectors_scaled=nan))
+
+
+def test_fit_is_deterministic_for_a_seed(reduced):
+    svm, X, d = reduced
+    again = BoundarySVM(**svm.get_params()).fit(X, d)
+    assert np.array_equal(again.dual_coef_, svm.dual_coef_)
+    assert np.array_equal(again.support_, svm.support_)
+
+
+# ----------------------------------------------------------------------- errors
+def test_error_cases_are_named_exceptions():
+    X, d = paper_like_boundary_data(200, seed=1, mode2_fraction=0.1)
+    with pytest.raises(InvalidInputError, match="only one mode"):
+        BoundarySVM(sigma=1.0, nu=1.0).fit(X, np.ones(len(d)))
+    few = d.copy()
+    few[few < 0] = 1.0
+    few[:3] = -1.0
+    with pytest.raises(InvalidInputError, match="too few points"):
+        BoundarySVM(sigma=1.0, nu=1.0).fit(X, few)
+    for bad in (np.nan, np.inf, -np.inf):
+        Xb = X.copy()
+        Xb[17, 1] = bad
+        with pytest.raises(InvalidInputError, match="non-finite.*row 17, column 1"):
+            BoundarySVM(sigma=1.0, nu=1.0).fit(Xb, d)
+    db = d.copy()
+    db[0] = 0.0
+    with pytest.raises(InvalidInputError, match=r"\+1"):
+        BoundarySVM(sigma=1.0, nu=1.0).fit(X, db)
+    with pytest.raises(InvalidInputError):
+        BoundarySVM(sigma=1.0, nu=1.0).fit(X, d > 0)  # booleans are not labels
+    with pytest.raises(InvalidInputError):
+        BoundarySVM(sigma=1.0, nu=1.0).fit(X[:, 0], d)  # 1-D X
+    with pytest.raises(InvalidInputError):
+        BoundarySVM(sigma=1.0, nu=1.0).fit(X, d[:-1])
+    with pytest.raises(InvalidInputError):
+        BoundarySVM(sigma=-1.0).fit(X, d)
+    with pytest.raises(InvalidInputError):
+        BoundarySVM(class_weight="weird").fit(X, d)
+    with pytest.raises(NotFittedError):
+        BoundarySVM().decision_function(X)
+    svm = BoundarySVM(sigma=1.0, nu=10.0).fit(X, d)
+    with pytest.raises(InvalidInputError):
+        svm.decision_function(X[:, :2])
+    Xq = X[:3].copy()
+    Xq[1, 2] = np.nan
+    with pytest.raises(InvalidInputError, match="non-finite"):
+        svm.gradient(Xq)
+
+
+def test_solver_not_reaching_tolerance_raises_with_osqp_status():
+    X, d = paper_like_boundary_data(200, seed=1, mode2_fraction=0.1)
+    with pytest.raises(SolverError) as info:
+        BoundarySVM(sigma=0.5, nu=1000.0, max_iter=2).fit(X, d)
+    assert info.value.solver == "osqp"
+    assert info.value.status == "maximum iterations reached"
+    assert "III.9" in str(info.value)
+
+
+# ----------------------------------------------------------------------- vs libsvm
+def test_balanced_accuracy_not_below_libsvm_on_paper_data():
+    sklearn_svm = pytest.importorskip("sklearn.svm")
+    if PAPER_NPZ.exists():
+        with np.load(PAPER_NPZ) as z:
+            X, d = np.asarray(z["X"], float), np.asarray(z["d"], float)
+        tr, te = stratified_split(d, 0.3, np.random.default_rng(12))
+        X, d, Xt, dt = X[tr], d[tr], X[te], d[te]
+    else:  # the stand-in until the DART-generated file exists
+        X, d = paper_like_boundary_data(3400, seed=12)
+        Xt, dt = paper_like_boundary_data(10000, seed=1012)
+    ours = BoundarySVM(random_state=0).fit(X, d)
+    S, St = ours.scaler_.transform(X), ours.scaler_.transform(Xt)
+    lib = sklearn_svm.SVC(kernel="rbf", gamma=1.0 / ours.sigma_**2, C=ours.nu_,
+                          class_weight="balanced").fit(S, d)
+    ours_bacc = balanced_accuracy(dt, ours.predict(Xt))
+    lib_bacc = balanced_accuracy(dt, lib.predict(St).astype(int))
+    assert ours.selection_.method == "validation"
+    assert ours_bacc >= lib_bacc - 0.005, (ours_bacc, lib_bacc, ours.sigma_, ours.nu_)
