@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from typing import Callable
 
@@ -58,9 +59,33 @@ def scene_from_args(args: argparse.Namespace):
     return scene
 
 
+class native_stdout_to_stderr:
+    """Route file descriptor 1 to stderr while solvers run: OSQP's C code prints
+    ("Polishing not needed ...") straight to fd 1, which would corrupt the JSON on stdout."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+        emit.fd = self._saved
+        return self
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        emit.fd = None
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        return False
+
+
 def emit(obj) -> None:
-    sys.stdout.write(json.dumps(obj, indent=None, allow_nan=False) + "\n")
-    sys.stdout.flush()
+    text = json.dumps(obj, indent=None, allow_nan=False) + "\n"
+    saved = getattr(emit, "fd", None)
+    if saved is not None:  # fd 1 is routed to stderr: write the result to the real stdout
+        os.write(saved, text.encode())
+    else:
+        sys.stdout.write(text)
+        sys.stdout.flush()
 
 
 # -- scene -----------------------------------------------------------------------------
@@ -117,11 +142,20 @@ def _extensions():
     return out
 
 
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with native_stdout_to_stderr() if getattr(args, "quiet_native", True) else _null():
+            return int(args.func(args) or 0)
     except PlanshiftError as exc:
         sys.stderr.write(f"planshift: {exc}\n")
         return 2
@@ -134,4 +168,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # run the imported module's main, not this __main__ copy: subcommands import
+    # planshift.cli and must share its state (the routed stdout)
+    from planshift.cli import main as _main
+
+    raise SystemExit(_main())
