@@ -34,6 +34,13 @@ ENV PATH=/opt/planshift/bin:${PATH} \
     PYTHONUNBUFFERED=1 \
     PLANSHIFT_DATA_DIR=/data \
     MPLCONFIGDIR=/tmp/matplotlib
+# dartpy links libGL and libX11 (for its OpenSceneGraph viewer, which the service never opens): they must
+# be present for the import to load.  Versions are not pinned because BASE_IMAGE varies (python:3.11-slim,
+# a local bookworm); Debian stable's security updates are the pin.
+# hadolint ignore=DL3008
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgl1 libx11-6 \
+    && rm -rf /var/lib/apt/lists/*
 RUN groupadd --system --gid 10001 planshift \
     && useradd --system --uid 10001 --gid planshift --home-dir /data --no-create-home --shell /usr/sbin/nologin planshift \
     && mkdir -p /data \

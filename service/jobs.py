@@ -37,7 +37,6 @@ import struct
 import sys
 import threading
 import time
-import traceback
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
@@ -123,7 +122,21 @@ def _watch_parent(ppid: int) -> None:
             os._exit(3)
 
 
-def _worker_main(target: str, params_json: str, conn: multiprocessing.connection.Connection, ppid: int) -> None:
+def _worker_logging(job_id: str) -> logging.Logger:
+    """JSON lines on stderr like the service's own (the worker is a fresh interpreter: nothing is configured)."""
+    from service.logs import JsonFormatter
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter())
+    wlog = logging.getLogger("planshift.service.worker")
+    wlog.handlers[:] = [handler]
+    wlog.propagate = False
+    wlog.setLevel(logging.INFO)
+    return logging.LoggerAdapter(wlog, {"job_id": job_id, "pid": os.getpid()})  # type: ignore[return-value]
+
+
+def _worker_main(target: str, params_json: str, conn: multiprocessing.connection.Connection, ppid: int,
+                 job_id: str = "") -> None:
     """Entry point of a spawned worker process."""
     _set_parent_death_signal()
     if os.getppid() != ppid:
@@ -154,7 +167,8 @@ def _worker_main(target: str, params_json: str, conn: multiprocessing.connection
         kind = type(exc).__name__
         message = str(exc) or kind
         if not _is_user_error(exc):
-            traceback.print_exc(file=sys.stderr)  # for the operator's log, never the client
+            # the traceback is for the operator's log, never for the client
+            _worker_logging(job_id).error("learning worker failed", exc_info=True)
             message = f"internal error in the learning worker ({kind}: {message})"
         try:
             conn.send_bytes(b"E" + json.dumps({"kind": kind, "message": message[:2000]}).encode())
@@ -273,7 +287,7 @@ class LocalProcessRunner(JobRunner):
         parent, child = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(
             target=_worker_main,
-            args=(spec.target, json.dumps(spec.params, allow_nan=False), child, os.getpid()),
+            args=(spec.target, json.dumps(spec.params, allow_nan=False), child, os.getpid(), spec.job_id),
             name=f"planshift-job-{spec.job_id}",
             daemon=True,
         )
