@@ -48,8 +48,11 @@ mode" we need robustness to noise.  The choices, and why:
    set is the union of their variables.  Groups are formed from evidence:
 
    * a variable's moves count as evidence only when **persistent**: the next
-     sample stays away from the old rest level (by 3σ).  A noise spike, which
-     comes back, is never evidence — however often it recurs.  Because of this
+     three samples stay away from the old rest level (by 3σ; fewer if the
+     episode ends first).  A noise spike or a short burst, which comes back,
+     is never evidence — however often it recurs.  (A pushed object stays
+     where it was pushed; to come back it must be pushed from the other side,
+     which takes the pusher more than three steps.)  Because of this
      one persistent move is enough (``min_events = 1``), which is what finds
      an object that was pushed once (object 2 in some babbling logs).
    * **Y1** is formed after a warm-up (``warmup`` active steps): the most
@@ -66,7 +69,10 @@ mode" we need robustness to noise.  The choices, and why:
      paper II: objects do not move by themselves); otherwise let g* be the
      deepest group it depends on — j joins g* if g* (almost) never moves
      without it (one body; for Y1, whose coordinates miss some of the hand's
-     moves: if Y1 moves without j in fewer than ``push_fraction`` of its moves), joins a group h pushed by g* if it mostly moves with h (another
+     moves: if Y1 moves without j in fewer than ``push_fraction`` of its moves;
+     the rate is judged by its 95 % Clopper–Pearson interval, and j waits while
+     the interval straddles the line — a premature "one body" merged two
+     objects that happened to touch for their first 30 moves), joins a group h pushed by g* if it mostly moves with h (another
      coordinate of that object), and otherwise **starts a new group pushed by
      g*** — the paper's superset transition (III.3).  Dependence on a pushed
      group is judged within ±1 step, since a slow push may be dated a step
@@ -179,6 +185,16 @@ class _Buf:
         return b
 
 
+def _binomial_interval(k: int, n: int, confidence: float) -> tuple[float, float]:
+    """Two-sided Clopper–Pearson interval of a rate from k successes in n trials."""
+    if n <= 0:
+        return 0.0, 1.0
+    a = (1.0 - confidence) / 2.0
+    lo = 0.0 if k <= 0 else float(stats.beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k >= n else float(stats.beta.ppf(1.0 - a, k + 1, n - k))
+    return lo, hi
+
+
 def _as_vector(v, name: str, size: int | None = None) -> np.ndarray:
     try:
         arr = np.asarray(v, dtype=float).reshape(-1)
@@ -258,17 +274,18 @@ class ModeDiscovery:
     ----------
     threshold_factor : k; a variable moved when |Δy| > k·√2·σ or it left its rest level by k·σ.
     floor : smallest threshold (observation units); stands in for σ = 0 (noise-free data).
-    persistence_factor : a move is evidence for a new group only if the next sample stays
-        this many σ away from the old rest level (a spike comes back; a push does not).
+    persistence_factor, persist_steps : a move is evidence for a new group only if the next
+        ``persist_steps`` samples stay this many σ away from the old rest level (a spike
+        comes back; a pushed object stays where it was pushed).
     min_events : persistent moves a variable needs before it is placed in a group.
     warmup : active steps (some variable moved) before Y1 is formed.
     dependence_tol : j "never moves without" g when at most this fraction of j's moves lack g.
     push_fraction : ... and g pushes j (rather than being the same body) when g moves without j
         in at least this fraction of g's moves (a pusher moves mostly without contact).
     support_factor : the lenient threshold (in σ) for "g moved at all" when j surely moved.
-    min_same_body : moves of a group, counted from a variable's first move, before the
-        variable may be declared part of it (absence of independent motion needs evidence;
-        a push is declared as soon as the group is seen moving without it).
+    confidence : level of the interval on "how often g moves without j" that decides between
+        one body and a push; while the interval straddles the line, j waits (absence of
+        independent motion needs evidence; a push is clear after a few moves).
     min_mode_count : occurrences a non-push-closed set of moving groups needs to become a mode.
     pool_noise : pool the calibrated σ across variables when compatible (see
         :func:`robust_noise_scale`).
@@ -302,19 +319,21 @@ class ModeDiscovery:
     """
 
     def __init__(self, *, threshold_factor: float = 6.0, floor: float = 1e-4,
-                 persistence_factor: float = 3.0, min_events: int = 1, warmup: int = 200,
+                 persistence_factor: float = 3.0, persist_steps: int = 3, min_events: int = 1,
+                 warmup: int = 200,
                  dependence_tol: float = 0.1, push_fraction: float = 0.5, support_factor: float = 3.0,
-                 min_same_body: int = 30, min_mode_count: int = 3, pool_noise: bool = True,
+                 confidence: float = 0.95, min_mode_count: int = 3, pool_noise: bool = True,
                  noise_sigma=None) -> None:
         self.threshold_factor = threshold_factor
         self.floor = floor
         self.persistence_factor = persistence_factor
+        self.persist_steps = persist_steps
         self.min_events = min_events
         self.warmup = warmup
         self.dependence_tol = dependence_tol
         self.push_fraction = push_fraction
         self.support_factor = support_factor
-        self.min_same_body = min_same_body
+        self.confidence = confidence
         self.min_mode_count = min_mode_count
         self.pool_noise = pool_noise
         self.noise_sigma = noise_sigma
@@ -340,7 +359,9 @@ class ModeDiscovery:
             raise InvalidInputError("dependence_tol must be below 0.5")
         if not 0 < self.push_fraction < 1:
             raise InvalidInputError("push_fraction must be in (0, 1)")
-        for name in ("min_events", "warmup", "min_mode_count", "min_same_body"):
+        if not (isinstance(self.confidence, (int, float)) and 0.5 <= self.confidence < 1):
+            raise InvalidInputError("confidence must be in [0.5, 1)")
+        for name in ("min_events", "warmup", "min_mode_count", "persist_steps"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InvalidInputError(f"{name} must be a positive integer")
@@ -373,9 +394,12 @@ class ModeDiscovery:
         self._rest: list[list[float]] = [[] for _ in range(ell)]
         self._rest_b = np.zeros(ell, dtype=np.int64)  # record index of the stretch's second sample
         # pending confirmations: var -> (record, rest mean before, rest count before)
-        self._pending_conf: dict[int, tuple[int, float, int]] = {}
+        # pending confirmations: [var, record, rest mean before, rest count before, samples held,
+        # rest stretch before, its start index]
+        self._pending_conf: list[list] = []
         self._n_conf = np.zeros(ell, dtype=np.int64)
         self._n_active = 0
+        self._fresh = np.ones(ell, dtype=bool)
         self._chi2_cache: dict[int, float] = {}
         # structure
         self._var_group = np.full(ell, -1, dtype=np.int64)
@@ -446,8 +470,10 @@ class ModeDiscovery:
         Examples
         --------
         >>> md = ModeDiscovery(noise_sigma=0.0, warmup=2)
-        >>> [md.observe([0.1 * t, 0.0]) for t in range(4)]
-        [None, None, 0, 0]
+        >>> [md.observe([0.1 * t, 0.0]) for t in range(8)]  # Y1 needs evidence first
+        [None, None, None, None, None, 0, 0, 0]
+        >>> md.step_modes_.tolist()  # ... then the earlier steps are labelled too
+        [-1, 0, 0, 0, 0, 0, 0, 0]
         """
         self._require_ready()
         if self._ell is None:  # a scalar noise_sigma: ℓ comes from the first observation
@@ -479,10 +505,18 @@ class ModeDiscovery:
     def _start_episode(self, y: np.ndarray, th) -> None:
         self._episode += 1
         self._prev_y, self._prev_th = y, th
-        self._pending_conf.clear()  # a move cannot be confirmed across a reset
+        # a reset ends the check: a move whose new level held at least one more sample counts
+        dummy: list[int] = []
+        for j, e, _, _, held, _, _ in self._pending_conf:
+            if held >= 1:
+                self._confirm(e, j, dummy)
+        self._pending_conf = []
         for j in range(self._ell):
             self._rest[j] = [float(y[j])]
             self._rest_b[j] = self._Y.n
+        # the first sample of an episode may itself be an outlier: a move away from it is
+        # a motion (III.2) but not evidence for a group
+        self._fresh = np.ones(self._ell, dtype=bool)
 
     def _record(self, y: np.ndarray, th, call: int) -> int:
         ell, sig = self._ell, self.noise_
@@ -505,17 +539,45 @@ class ModeDiscovery:
         dirty = {t}
         new_conf: list[int] = []
 
-        # 1. confirm last step's moves (persistence: the new level held)
-        for j, (e, rmean, rn) in list(self._pending_conf.items()):
+        # 1. persistence of earlier moves: evidence once the new level held for
+        # ``persist_steps`` more samples; a return to the old level marks a spike
+        keep, spiked = [], {}
+        for item in self._pending_conf:
+            j, e, rmean, rn, held = item[:5]
+            if j in spiked:
+                continue
             thr = max(self.persistence_factor * sig[j] * np.sqrt(1.0 + 1.0 / rn), 0.5 * fl)
-            if abs(y[j] - rmean) > thr:
+            if abs(y[j] - rmean) <= thr:
+                spiked[j] = item
+                continue
+            item[4] = held + 1
+            if item[4] >= self.persist_steps:
                 self._confirm(e, j, new_conf)
-        self._pending_conf.clear()
+            else:
+                keep.append(item)
+        self._pending_conf = [it for it in keep if not (it[0] in spiked and it[1] >= spiked[it[0]][1])]
+        if not self._groups:
+            spiked = {}  # before Y1 exists a hand coordinate may be among them: keep its motion
+        for j, item in spiked.items():
+            if self._var_group[j] == 0:
+                continue  # the hand goes and comes back: real motion, only not evidence
+            # an object back at its old rest level within a few steps: a spike (or burst)
+            # of noise, not a push — undo it and its echoes, resume the old rest stretch
+            e = item[1]
+            M = self._M.a
+            later = np.flatnonzero(M[e:t, j]) + e
+            M[later, j] = False
+            dirty.update(later.tolist())
+            self._rest[j] = list(item[5]) + [float(y[j])]
+            self._rest_b[j] = item[6]
+        skip = set(j for j in spiked if self._var_group[j] != 0)
 
         # 2. motion test (III.1, III.2 with the noise model)
         step_thr = np.maximum(k * np.sqrt(2.0) * sig, fl)
         dy = np.abs(y - yp)
         for j in range(ell):
+            if j in skip:
+                continue
             rest = self._rest[j]
             n = len(rest)
             rmean = float(np.mean(rest))
@@ -529,19 +591,24 @@ class ModeDiscovery:
             if rest_hit and not step_hit and n >= 2:
                 old, new, m = self._change_point(rest, float(y[j]))
                 e = int(self._rest_b[j]) + m - 1
-                if e < t:  # dated back: the new level already held for ≥ 2 samples
+                if e < t:  # dated back: the new level already held for n − m more samples
                     M[e, j] = True
                     dirty.add(e)
                     sd = sig[j] * np.sqrt(1.0 / m + 1.0 / (n + 1 - m))
                     if abs(new - old) > max(self.persistence_factor * sd, 0.5 * fl):
-                        self._confirm(e, j, new_conf)
+                        if n - m >= self.persist_steps:
+                            self._confirm(e, j, new_conf)
+                        else:
+                            self._pending_conf.append([j, e, old, m, n - m, rest[:m], int(self._rest_b[j])])
                     self._rest[j] = [float(y[j])]
                     self._rest_b[j] = t + 1
                     continue
             M[t, j] = True
-            self._pending_conf[j] = (t, rmean, n)
+            if not self._fresh[j]:
+                self._pending_conf.append([j, t, rmean, n, 0, rest, int(self._rest_b[j])])
             self._rest[j] = [float(y[j])]
             self._rest_b[j] = t + 1
+        self._fresh[:] = False
         # 2b. a group moved when its displacement as a whole is beyond the noise (χ² test
         # with the same false-alarm rate), though no single coordinate is: a hand moving
         # 1 cm diagonally changes each coordinate by 7 mm, below the 8.5 mm threshold.
@@ -695,8 +762,10 @@ class ModeDiscovery:
             S = self._support(y1)
             Ej = C[:, j]
             nj, ng = int(self._n_conf[j]), int(np.count_nonzero(G))
+            # j's side of "moves without" is its evidence (persistent moves), the other side
+            # any motion of j at all: a coordinate that jiggles back still moved
             if self._rarely(np.count_nonzero(Ej & ~S), nj) and \
-                    np.count_nonzero(G & ~Ej) >= self.push_fraction * ng:
+                    np.count_nonzero(G & ~M[:, j]) >= self.push_fraction * ng:
                 continue  # depends on Y1: pushed, placed later by _place
             y1.append(j)
         self._new_group(y1, -1)
@@ -746,19 +815,41 @@ class ModeDiscovery:
                 self._join(j, 0)
                 return True
             return False
+        # an unplaced variable k that j depends on (and not k on j) sits between g* and j in
+        # the chain: place k first, or j would be attached one link too low
+        M = self._M.v
+        for k in range(self._ell):
+            if k == j or self._var_group[k] >= 0 or self._n_conf[k] < self.min_events:
+                continue
+            Ek = C[:, k]
+            if self._rarely(int(np.count_nonzero(Ej & ~self._dilate(M[:, k]))), nj) and \
+                    not self._rarely(int(np.count_nonzero(Ek & ~self._dilate(M[:, j]))), int(self._n_conf[k])):
+                return False
         gs = max(D, key=lambda g: (self._depth(g), g))
         ng = int(np.count_nonzero(G[:, gs]))
-        a_gj = int(np.count_nonzero(G[:, gs] & ~Ej))
-        if self._rarely(a_gj, ng) or (gs == 0 and a_gj < self.push_fraction * ng):
-            # the same body, not a push: g* (almost) never moves without j — or, for the
-            # robot, a coordinate that misses some of the hand's moves (a pusher moves
-            # without what it pushes most of the time).  "Never" needs evidence: wait
-            # until g* moved often enough since j was first seen to move.
-            first = int(np.flatnonzero(Ej)[0])
-            if int(np.count_nonzero(G[first:, gs])) < self.min_same_body:
+        a_gj = int(np.count_nonzero(G[:, gs] & ~self._M.v[:, j]))
+        # Same body or pushed?  A pusher moves without what it pushes (out of contact);
+        # one body's coordinates move together.  Decide on the rate r = a_gj / ng at which
+        # g* moves without j, by its Clopper–Pearson interval, and wait while it is unclear.
+        # For the robot (Y1), whose coordinates miss some of the hand's moves, the line is
+        # ``push_fraction``; for an object, "(almost) never" — dependence_tol (a push once
+        # the rate is surely above half of that).
+        # Two objects resting against each other move together for a long time before
+        # one is pushed back alone, so "one body" among objects needs much stronger
+        # evidence (99.9 %) than a push does; a scene's objects are 1-D anyway.
+        lo_r, hi_r = _binomial_interval(a_gj, ng, self.confidence)
+        if gs == 0:
+            if hi_r < self.push_fraction:
+                self._join(j, gs)
+                return True
+            if lo_r < self.push_fraction:
+                return False  # not clear yet: j stays pending
+        else:
+            if _binomial_interval(a_gj, ng, 0.999)[1] < self.dependence_tol:
+                self._join(j, gs)
+                return True
+            if lo_r < 0.5 * self.dependence_tol:
                 return False
-            self._join(j, gs)
-            return True
         best, best_c = -1, 0
         for h in range(1, len(self._groups)):
             if self._pusher[h] != gs or h in D:
@@ -1156,8 +1247,8 @@ class ModeDiscovery:
         }
 
     # ------------------------------------------------------------------ serialisation
-    _PARAMS = ("threshold_factor", "floor", "persistence_factor", "min_events", "warmup",
-               "dependence_tol", "push_fraction", "support_factor", "min_same_body", "min_mode_count",
+    _PARAMS = ("threshold_factor", "floor", "persistence_factor", "persist_steps", "min_events", "warmup",
+               "dependence_tol", "push_fraction", "support_factor", "confidence", "min_mode_count",
                "pool_noise")
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -1171,9 +1262,10 @@ class ModeDiscovery:
         ell = self._ell
         rest_len = np.array([len(r) for r in self._rest], dtype=np.int64)
         rest_flat = np.array([v for r in self._rest for v in r], dtype=float)
-        pc = np.array([[j, e, rn] for j, (e, _, rn) in sorted(self._pending_conf.items())],
-                      dtype=np.int64).reshape(-1, 3)
-        pcm = np.array([m for _, (_, m, _) in sorted(self._pending_conf.items())], dtype=float)
+        pc = np.array([[j, e, rn, held, len(r), b] for j, e, _, rn, held, r, b in self._pending_conf],
+                      dtype=np.int64).reshape(-1, 6)
+        pcm = np.array([it[2] for it in self._pending_conf], dtype=float)
+        pcr = np.array([v for it in self._pending_conf for v in it[5]], dtype=float)
         out = {
             "format_version": np.array(FORMAT_VERSION),
             "kind": np.array("ModeDiscovery"),
@@ -1188,7 +1280,8 @@ class ModeDiscovery:
             "prev_y": np.full(ell, np.nan) if self._prev_y is None else self._prev_y.copy(),
             "has_prev": np.array(self._prev_y is not None),
             "rest_len": rest_len, "rest_flat": rest_flat, "rest_b": self._rest_b.copy(),
-            "pending_conf": pc, "pending_conf_mean": pcm, "n_conf": self._n_conf.copy(),
+            "fresh": self._fresh.copy(),
+            "pending_conf": pc, "pending_conf_mean": pcm, "pending_conf_rest": pcr, "n_conf": self._n_conf.copy(),
             "var_group": self._var_group.copy(),
             "pusher": np.array(self._pusher, dtype=np.int64),
             "mode_keys": np.array(self._mode_keys, dtype=np.int64),
@@ -1216,7 +1309,7 @@ class ModeDiscovery:
             if p.shape != (len(cls._PARAMS),):
                 raise ModelFormatError("ModeDiscovery params have the wrong length")
             kw = dict(zip(cls._PARAMS, p.tolist()))
-            for name in ("min_events", "warmup", "min_mode_count", "min_same_body"):
+            for name in ("min_events", "warmup", "min_mode_count", "persist_steps"):
                 kw[name] = int(kw[name])
             kw["pool_noise"] = bool(kw["pool_noise"])
             noise = np.asarray(arrays["noise"], float)
@@ -1254,9 +1347,15 @@ class ModeDiscovery:
             off = np.concatenate([[0], np.cumsum(rl)])
             md._rest = [rf[off[j]:off[j + 1]].tolist() for j in range(ell)]
             md._rest_b = np.asarray(arrays["rest_b"], np.int64).copy()
-            pc = np.asarray(arrays["pending_conf"], np.int64).reshape(-1, 3)
+            md._fresh = np.asarray(arrays["fresh"], bool).copy()
+            pc = np.asarray(arrays["pending_conf"], np.int64).reshape(-1, 6)
             pcm = np.asarray(arrays["pending_conf_mean"], float)
-            md._pending_conf = {int(j): (int(e), float(m), int(rn)) for (j, e, rn), m in zip(pc, pcm)}
+            pcr = np.asarray(arrays["pending_conf_rest"], float)
+            if pc[:, 4].sum() != pcr.size:
+                raise ModelFormatError("ModeDiscovery pending state is inconsistent")
+            po = np.concatenate([[0], np.cumsum(pc[:, 4])])
+            md._pending_conf = [[int(j), int(e), float(m), int(rn), int(h), pcr[po[k]:po[k + 1]].tolist(), int(b)]
+                                for k, ((j, e, rn, h, _, b), m) in enumerate(zip(pc, pcm))]
             md._n_conf = np.asarray(arrays["n_conf"], np.int64).copy()
             vg = np.asarray(arrays["var_group"], np.int64)
             pus = np.asarray(arrays["pusher"], np.int64).reshape(-1)
