@@ -49,6 +49,43 @@ class _LRU:
             self._d.pop(key, None)
 
 
+class FairLock:
+    """A re-entrant lock that serves waiters in arrival order.
+
+    ``threading.Lock`` lets a thread that just released it take it straight back, so with many
+    concurrent requests a few wait far longer than the rest (p99 of 1.7 s at 8 clients, p50 60 ms).
+    A ticket queue keeps the waiting fair.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._next = 0
+        self._serving = 0
+        self._owner: int | None = None
+        self._depth = 0
+
+    def __enter__(self) -> "FairLock":
+        me = threading.get_ident()
+        with self._cond:
+            if self._owner == me:
+                self._depth += 1
+                return self
+            ticket = self._next
+            self._next += 1
+            while self._serving != ticket:
+                self._cond.wait()
+            self._owner, self._depth = me, 1
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._cond:
+            self._depth -= 1
+            if self._depth == 0:
+                self._owner = None
+                self._serving += 1
+                self._cond.notify_all()
+
+
 class StoreJobEvents:
     """Runner events written to the store (progress throttled: every write is an fsync)."""
 
@@ -112,7 +149,7 @@ class Core:
         # four threads planning at once); matplotlib's pyplot is not thread-safe either.  The GIL already
         # holds this process to about one core, so the lock costs little throughput; for more, run more
         # replicas behind a balancer, each with its own data directory.
-        self._library_lock = threading.RLock()
+        self._library_lock = FairLock()
         self._rollouts = threading.BoundedSemaphore(settings.max_concurrent_rollouts)
 
     def close(self) -> None:
