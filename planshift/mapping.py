@@ -101,13 +101,27 @@ def _vector(v, name: str, size: int) -> np.ndarray:
 
 def _ridge_gcv(Phi: np.ndarray, Y: np.ndarray, lambdas=None) -> tuple[np.ndarray, float]:
     """Ridge regression Y ≈ Phi W with λ chosen by generalised cross-validation (one SVD)."""
-    N = Phi.shape[0]
-    U, s, Vt = np.linalg.svd(Phi, full_matrices=False)
-    UtY = U.T @ Y
+    N, P = Phi.shape
+    if P <= 64:
+        U, s, Vt = np.linalg.svd(Phi, full_matrices=False)
+        UtY = U.T @ Y
+        lo = -14
+    else:
+        # many features: the eigen-decomposition of the P×P Gram matrix is several times
+        # cheaper than the SVD of the tall N×P matrix; ridge weights below 1e-12·σ_max²
+        # would not be resolved through the squared spectrum, so the grid starts there
+        ev, V = np.linalg.eigh(Phi.T @ Phi)
+        ev, V = ev[::-1], V[:, ::-1]
+        s = np.sqrt(np.clip(ev, 0.0, None))
+        keep = s > s[0] * 1e-9
+        s, V = s[keep], V[:, keep]
+        Vt = V.T
+        UtY = (Vt @ (Phi.T @ Y)) / s[:, None]
+        lo = -12
     resid0 = float(np.sum(Y**2) - np.sum(UtY**2))  # part of Y outside span(Phi)
     smax = s[0] if s.size else 1.0
     if lambdas is None:
-        lambdas = (smax**2) * np.logspace(-14, -1, 27)
+        lambdas = (smax**2) * np.logspace(lo, -1, 2 * (-1 - lo) + 1)
     best = (np.inf, None)
     for lam in lambdas:
         f = s**2 / (s**2 + lam)
@@ -167,7 +181,7 @@ class KinematicMap:
     (2, 3)
     """
 
-    def __init__(self, *, basis: str = "auto", n_features: int = 600, bandwidth: float | None = None,
+    def __init__(self, *, basis: str = "auto", n_features: int = 300, bandwidth: float | None = None,
                  seed: int = 0, damping: float = 1e-3, iterations: int = 4) -> None:
         if basis not in ("auto", "trig", "rff"):
             raise InvalidInputError('basis must be "auto", "trig" or "rff"')
@@ -508,21 +522,24 @@ class PushMap:
     def _solve_P(self, K: np.ndarray) -> np.ndarray:
         """Robust local fit for each row of kernel weights K: (Q, d_j, d_i).
 
-        Weighted least squares with the global fit as a prior, reweighted three times by
-        Tukey's biweight of the residuals at the global residual scale: steps in which
-        contact began or ended part-way (the box moved less than the contact relation
-        says) or a corner was grazed are outliers of the relation and must not drag it.
+        Weighted least squares with the global fit as a prior, then three reweightings by
+        Tukey's biweight of the residuals at the *local* robust scale (kernel-weighted
+        median, never below the global one): steps in which contact began or ended
+        part-way (the box moved less than the contact relation says) are outliers of the
+        relation and must not drag it, while a region whose Jacobian differs (a corner)
+        is fitted by its own samples.
         """
         lam = self.prior * self.u2_
         du, dv = self.du_, self.dv_
         uu = np.einsum("ni,nk->nik", du, du)
         uv = np.einsum("ni,nj->nij", du, dv)
-        P = np.broadcast_to(self.P_global_, (len(K),) + self.P_global_.shape).copy()
-        c = 4.685 * self.scale_
-        for _ in range(3):
-            e = np.linalg.norm(dv[None] - np.einsum("qji,ni->qnj", P, du), axis=2)
-            r = np.clip(1.0 - (e / c) ** 2, 0.0, None) ** 2
-            W = K * r
+        W = K
+        P = None
+        for it in range(4):
+            if it > 0:
+                e = np.linalg.norm(dv[None] - np.einsum("qji,ni->qnj", P, du), axis=2)
+                scale = np.maximum(1.4826 * _weighted_median(e, K), self.scale_)
+                W = K * np.clip(1.0 - (e / (4.685 * scale[:, None])) ** 2, 0.0, None) ** 2
             A = np.einsum("qn,nik->qik", W, uu) + lam * np.eye(self.d_i_)[None]
             B = np.einsum("qn,nij->qij", W, uv) + lam * self.P_global_.T[None]
             P = np.transpose(np.linalg.solve(A, B), (0, 2, 1))
@@ -532,9 +549,9 @@ class PushMap:
         return self._solve_P(self._weights(Zq, h))
 
     def _select_bandwidth(self) -> float:
-        """Leave-one-out choice of the kernel width (over a deterministic subset beyond 1500 rows)."""
+        """Leave-one-out choice of the kernel width (over a deterministic subset beyond 400 rows)."""
         N = len(self.Z_)
-        idx = np.arange(N) if N <= 1500 else np.linspace(0, N - 1, 1500).astype(int)
+        idx = np.arange(N) if N <= 400 else np.linspace(0, N - 1, 400).astype(int)
         best = (np.inf, self.bandwidths[-1])
         for h in self.bandwidths:
             W = self._weights(self.Z_[idx], h)
@@ -625,6 +642,16 @@ class PushMap:
             raise
         except (KeyError, ValueError, TypeError, IndexError, InvalidInputError) as exc:
             raise ModelFormatError(f"not a valid PushMap: {exc}") from None
+
+
+def _weighted_median(e: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Row-wise weighted median of e (Q, N) with weights w (Q, N)."""
+    order = np.argsort(e, axis=1)
+    es = np.take_along_axis(e, order, axis=1)
+    cw = np.cumsum(np.take_along_axis(w, order, axis=1), axis=1)
+    half = 0.5 * cw[:, -1:]
+    idx = np.argmax(cw >= half, axis=1)
+    return es[np.arange(len(e)), idx]
 
 
 def _robust_linear(du: np.ndarray, dv: np.ndarray, iters: int = 30) -> tuple[np.ndarray, float]:
