@@ -333,7 +333,7 @@ class Store:
                 (model_id, dumps(scene), scene_name, seed, None if budget is None else dumps(budget), job_id, now, now),
             )
             c.execute(
-                "INSERT INTO jobs (id, model_id, state, progress, created_at) VALUES (?, ?, 'queued', 0, ?)",
+                "INSERT INTO jobs (id, model_id, state, progress, stage, created_at) VALUES (?, ?, 'queued', 0, 'queued', ?)",
                 (job_id, model_id, now),
             )
         return self.get_model(model_id), self.get_job(job_id)
@@ -347,7 +347,7 @@ class Store:
     def job_started(self, job_id: str, pid: int | None) -> None:
         with self._tx() as c:
             c.execute(
-                "UPDATE jobs SET state='running', started_at=?, worker_pid=? WHERE id=? AND state='queued'",
+                "UPDATE jobs SET state='running', stage='starting', started_at=?, worker_pid=? WHERE id=? AND state='queued'",
                 (time.time(), pid, job_id),
             )
 
