@@ -59,24 +59,30 @@ mode" we need robustness to noise.  The choices, and why:
      active variable, then, in order of activity, every variable that does not
      *depend* on Y1 — j depends on a group g when j (almost) never moves
      without g while g moves without j in most (≥ ``push_fraction``) of its
-     moves — a pusher is out of contact most of the time.  Each hand coordinate moves
-     without the other; a pushed object never moves without the hand.  The
+     moves — a pusher is out of contact most of the time.  Each hand
+     coordinate moves without the other; a pushed object never moves without
+     the hand.  The
      warm-up is long (200 steps, two episodes) because in a short stretch one
      hand coordinate can move only together with the other (a mostly vertical
      motion), and a box can be pushed in 40 % of the first 50 steps.
    * a later variable j is placed by its dependences on the existing groups:
      if it depends on none it moves by itself, hence belongs to the robot (Y1;
      paper II: objects do not move by themselves); otherwise let g* be the
-     deepest group it depends on — j joins g* if g* (almost) never moves
-     without it (one body; for Y1, whose coordinates miss some of the hand's
-     moves: if Y1 moves without j in fewer than ``push_fraction`` of its moves;
-     the rate is judged by its 95 % Clopper–Pearson interval, and j waits while
-     the interval straddles the line — a premature "one body" merged two
-     objects that happened to touch for their first 30 moves), joins a group h pushed by g* if it mostly moves with h (another
-     coordinate of that object), and otherwise **starts a new group pushed by
-     g*** — the paper's superset transition (III.3).  Dependence on a pushed
-     group is judged within ±1 step, since a slow push may be dated a step
-     apart for two objects; on Y1 exactly.
+     deepest group it depends on.  j joins g* when g* (almost) never moves
+     without it — one body — or a group already pushed by g* with which j
+     mostly moves (another coordinate of that object), and otherwise **starts
+     a new group pushed by g***: the paper's superset transition (III.3).  The rate at which g*
+     moves without j is judged by its Clopper–Pearson interval and j waits
+     while the interval straddles the line: for Y1, whose coordinates miss
+     some of the hand's moves, the line is ``push_fraction`` (95 %); for an
+     object it is ``dependence_tol`` at 99.9 %, because two objects resting
+     against each other move together for a long time before one is pushed
+     back alone (a premature "one body" merged two such objects after 30
+     moves; the scenes' objects are 1-D anyway).  A variable waits, too,
+     while another unplaced variable sits between g* and it in the chain.
+     Dependence on a pushed group is judged within ±1 step, since a slow push
+     may be dated a step apart for two objects; on Y1 exactly, against a
+     lenient (3σ) test of "Y1 moved at all".
    * groups only grow; group ids and mode ids never change once given, so the
      online answers stay valid.
 
@@ -110,6 +116,7 @@ from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
 
 FORMAT_VERSION = 1
 _MAX_GROUPS = 62  # mode keys are int64 bitmasks over group ids
+_REST_KEEP = 1000  # samples of a rest stretch kept (bounded memory and change-point cost)
 
 
 @dataclass(frozen=True)
@@ -393,7 +400,6 @@ class ModeDiscovery:
         # per-variable rest stretch: samples since the variable last moved
         self._rest: list[list[float]] = [[] for _ in range(ell)]
         self._rest_b = np.zeros(ell, dtype=np.int64)  # record index of the stretch's second sample
-        # pending confirmations: var -> (record, rest mean before, rest count before)
         # pending confirmations: [var, record, rest mean before, rest count before, samples held,
         # rest stretch before, its start index]
         self._pending_conf: list[list] = []
@@ -586,6 +592,9 @@ class ModeDiscovery:
             rest_hit = abs(y[j] - rmean) > rest_thr
             if not (step_hit or rest_hit):
                 rest.append(float(y[j]))
+                if len(rest) > 2 * _REST_KEEP:  # a long rest: its level is known well enough
+                    del rest[:_REST_KEEP]
+                    self._rest_b[j] += _REST_KEEP
                 continue
             e = t
             if rest_hit and not step_hit and n >= 2:
