@@ -7,7 +7,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo test test-fast bench clean
+.PHONY: demo test test-fast bench serve bench-service docker-check clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,15 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/sim_throughput.py
+
+serve: $(STAMP)
+	$(BIN)/planshift serve --host 127.0.0.1 --port 8000 --data-dir data
+
+bench-service: $(STAMP)
+	$(BIN)/python bench/service_load.py
+
+docker-check:
+	docker/check.sh
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

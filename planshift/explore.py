@@ -43,6 +43,7 @@ class Explorer:
         kept = attempted = 0
         t = 0
         self._episode = 0
+        self._flips = 0
         while t < steps:
             obs = self._reset()
             self._episode += 1
@@ -100,10 +101,11 @@ class Explorer:
         u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
         straight = np.array([abs(float(ui @ -b.push_normal(m.maps[h], dv))) for ui, dv in zip(u, b.contact_dv)])
         # Coverage by design: step 3 alternates the push direction from episode to episode
-        # (both faces, so the reach region extends both ways); step 5 pushes toward where
-        # the next object was seen to start moving on odd episodes, and alternates after.
+        # (both faces, so the reach region extends both ways) and flips it when a push
+        # started moving a further object; step 5 pushes toward where the next object was
+        # seen to start moving, so the deeper mode is explored as far as the arm reaches.
         toward = self._toward_next(h, y) if deepest else 0.0
-        want = toward if toward and self._episode % 2 == 1 else (1.0 if self._episode % 2 == 0 else -1.0)
+        want = toward or (1.0 if (self._episode + self._flips) % 2 == 0 else -1.0)
         idx = np.flatnonzero((signs == want) & (straight > 0.9))
         if not len(idx):
             idx = np.flatnonzero(signs == want)
@@ -186,6 +188,12 @@ class Explorer:
             return None if plan["travel"] > 0.12 or plan["stall"] > 5 else plan
         # pushing: deeper mode reached → explore there; mode lost for a while → approach again
         deeper = [h for h in m.pushed_by(plan["tip"]) if m.tip_mode(h) is not None and mode == m.tip_mode(h)]
+        if not plan["deepest"] and mode is not None and mode != tip_mode and \
+                set(m.mode_groups(tip_mode)) < set(self.disc.mode_groups_[mode]):
+            # step 3 keeps mode 2: a push that started moving a further object (found
+            # online, so not yet in the model's boundaries) is ended and turned around
+            self._flips += 1
+            return None
         if deeper and plan["deepest"]:
             # the deeper mode is explored by driving the same chain on: the box carries
             # the disc, so the poorly-known disc → box mapping is not needed yet

@@ -82,7 +82,9 @@ class ChainMotion:
                 err = expected - g[lower] - d_low
                 u = d_low / (np.linalg.norm(d_low) + 1e-12)
                 d_low = d_low + 0.5 * (err - (err @ u) * u)
-            if keep:  # keep the contact of this link (boundary below the upper group)
+            # keep the contact of the tip's own link; its F was learned from mode j vs the mode
+            # below, so it says nothing once a deeper group moves too (or is meant to)
+            if keep and upper == tip and not allow_touch:
                 b = L.boundary_between(lower, upper)
                 if b is not None and b.supported(b.x_of(y)):
                     x = b.x_of(y)
