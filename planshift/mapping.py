@@ -25,9 +25,10 @@ Choice of function approximators (the paper uses a small neural network):
   (cos θ_k, sin θ_k) — products of rotation matrices — so this basis
   represents the true map exactly; nothing about link lengths or the chain's
   structure is assumed.  The fit is a linear least-squares problem: closed
-  form, deterministic, a few milliseconds on 3000 points for n ≤ 4 (well under
-  the 1 s budget up to n = 6, 729 features), with the ridge weight chosen by
-  generalised cross-validation from one SVD.  Because the model class contains
+  form and deterministic, with the ridge weight chosen by generalised
+  cross-validation from one SVD.  On 3000 points (measured on a loaded 2-core
+  machine): n = 2–4 in 0.01–0.4 s; n = 5 (243 features) ~1.5 s and n = 6 (729)
+  ~4 s — beyond four joints pass ``basis="rff"`` when the 1 s budget matters.  Because the model class contains
   the truth, its error is set by the observation noise alone (about 10⁻⁴ on
   the paper scene at σ = 10⁻³), where a small neural network would need
   thousands of iterations and a random restart to reach 10⁻³, and would not be
