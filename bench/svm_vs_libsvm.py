@@ -13,7 +13,8 @@ For each data set:
 
 One JSON line per data set: dataset, n, ours_s, libsvm_s (medians), ratio
 (median over repeats of ours/libsvm of the same repeat), ours_bacc, libsvm_bacc,
-plus sigma, nu, support-vector counts and our working-set report.
+plus sigma, nu, support-vector counts, our working-set report, and the same
+three numbers (fast_s, fast_ratio, fast_bacc) for ``max_points=400``.
 
 Data sets: ``paper`` = ``tests/data/paper_boundary_12.npz`` (keys X (n, 3):
 hand x, hand y, box q; d (n,) +1/-1) when it exists, split 70/30 stratified;
@@ -48,6 +49,7 @@ from planshift.svm_select import balanced_accuracy, stratified_split  # noqa: E4
 from planshift.svm_synth import paper_like_boundary_data, shell_data  # noqa: E402
 
 PAPER_NPZ = ROOT / "tests" / "data" / "paper_boundary_12.npz"
+FAST_POINTS = 400  # working-set cap of the "fast" variant reported alongside
 
 
 def load_dataset(name: str):
@@ -77,8 +79,8 @@ def run(name: str, repeats: int, seed: int = 0) -> dict:
     sigma, nu = auto.sigma_, auto.nu_
     # libsvm sees exactly the features our kernel sees
     S, St = auto.scaler_.transform(X), auto.scaler_.transform(Xt)
-    ours_t, lib_t = [], []
-    ours = lib = None
+    ours_t, fast_t, lib_t = [], [], []
+    ours = fast = lib = None
     for _ in range(repeats):
         t = time.perf_counter()
         ours = BoundarySVM(sigma=sigma, nu=nu, random_state=seed).fit(X, d)
@@ -86,7 +88,11 @@ def run(name: str, repeats: int, seed: int = 0) -> dict:
         t = time.perf_counter()
         lib = SVC(kernel="rbf", gamma=1.0 / sigma**2, C=nu, class_weight="balanced").fit(S, d)
         lib_t.append(time.perf_counter() - t)
-    ratio = float(np.median(np.array(ours_t) / np.array(lib_t)))
+        t = time.perf_counter()
+        fast = BoundarySVM(sigma=sigma, nu=nu, random_state=seed, max_points=FAST_POINTS).fit(X, d)
+        fast_t.append(time.perf_counter() - t)
+    lib_t = np.array(lib_t)
+    ratio = float(np.median(np.array(ours_t) / lib_t))
     return {
         "dataset": label, "n": int(len(d)),
         "ours_s": round(float(np.median(ours_t)), 4), "libsvm_s": round(float(np.median(lib_t)), 4),
@@ -96,7 +102,12 @@ def run(name: str, repeats: int, seed: int = 0) -> dict:
         "sigma": sigma, "nu": nu, "minority_fraction": round(float(np.mean(d == -1)), 4),
         "ours_select_s": round(select_s, 3), "ours_n_support": int(len(ours.dual_coef_)),
         "libsvm_n_support": int(lib.n_support_.sum()), "ours_reduction": ours.reduction_,
-        "ours_osqp_iterations": int(ours.status_.iterations), "repeats": repeats,
+        "ours_osqp_iterations": int(ours.status_.iterations),
+        # the same fit with a smaller working-set cap: faster, less accurate
+        "fast_max_points": FAST_POINTS, "fast_s": round(float(np.median(fast_t)), 4),
+        "fast_ratio": round(float(np.median(np.array(fast_t) / lib_t)), 2),
+        "fast_bacc": round(balanced_accuracy(dt, fast.predict(Xt)), 4),
+        "repeats": repeats,
     }
 
 

@@ -109,15 +109,20 @@ class BoundarySVM:
         Per-mode loss weights (diagonal of Q).  "balanced" (default) weighs
         the modes equally however few mode-j points there are.
     max_points : int or None
-        At most this many points go into the QP (stratified importance sample,
-        see :mod:`planshift.svm_reduce`); None = all (the paper's exact QP,
-        O(n^3)).
+        At most this many points go into the QP (:mod:`planshift.svm_reduce`).
+        The working set itself is as large as the set of points that can carry
+        dual weight -- a few hundred on the paper's boundary data -- and only
+        when that exceeds the cap is it subsampled.  None = all points (the
+        paper's exact QP, O(n^3)).
     scaling : "isotropic", "standard" or "none"
         Feature scaling (:class:`planshift.svm_kernel.FeatureScaler`).
     bias_scale : float
         b in Q = I/nu + D(K + b^2 ee^T)D; 1 is the paper's III.10.
+    cv_folds : int
+        Folds of the stratified cross-validation that chooses sigma, nu
+        (1 = a single held-out split of ``validation_fraction``).
     validation_fraction : float
-        Share of each mode held out when choosing sigma, nu.
+        Share of each mode held out when ``cv_folds`` = 1.
     sigma_grid, nu_grid : sequences or None
         Search grids (defaults in :mod:`planshift.svm_select`).
     tol : float
@@ -166,8 +171,8 @@ class BoundarySVM:
     (-1, 1)
     """
 
-    def __init__(self, *, sigma=None, nu=None, class_weight="balanced", max_points=400,
-                 scaling="isotropic", bias_scale=1.0, validation_fraction=0.25,
+    def __init__(self, *, sigma=None, nu=None, class_weight="balanced", max_points=1000,
+                 scaling="isotropic", bias_scale=1.0, cv_folds=1, validation_fraction=0.25,
                  sigma_grid=None, nu_grid=None, tol=1e-4, kkt_tol=1e-3, max_iter=10000,
                  polish=True, random_state=0):
         self.sigma = sigma
@@ -176,6 +181,7 @@ class BoundarySVM:
         self.max_points = max_points
         self.scaling = scaling
         self.bias_scale = bias_scale
+        self.cv_folds = cv_folds
         self.validation_fraction = validation_fraction
         self.sigma_grid = sigma_grid
         self.nu_grid = nu_grid
@@ -211,6 +217,8 @@ class BoundarySVM:
             raise InvalidInputError(f"max_points must be an integer >= {2 * MIN_POINTS_PER_CLASS} or None")
         if not (0.0 < float(self.validation_fraction) < 1.0):
             raise InvalidInputError("validation_fraction must lie in (0, 1)")
+        if int(self.cv_folds) != self.cv_folds or not 1 <= self.cv_folds <= 20:
+            raise InvalidInputError("cv_folds must be an integer in 1..20")
         if not (np.isfinite(self.bias_scale) and self.bias_scale > 0):
             raise InvalidInputError("bias_scale must be positive and finite")
         for name in ("tol", "kkt_tol"):
@@ -267,7 +275,7 @@ class BoundarySVM:
         max_points = None if self.max_points is None else int(self.max_points)
         selection = select_hyperparameters(
             S, y, sigma=self.sigma, nu=self.nu, sigma_grid=self.sigma_grid,
-            nu_grid=self.nu_grid, class_weight=self.class_weight,
+            nu_grid=self.nu_grid, class_weight=self.class_weight, cv_folds=int(self.cv_folds),
             validation_fraction=float(self.validation_fraction), max_points=max_points,
             bias_scale=float(self.bias_scale), solver_options=self._solver_options(), rng=rng)
         c = class_weights(y, self.class_weight)

@@ -20,7 +20,7 @@ from planshift.svm_reduce import WorkingSet, refine_working_set, select_working_
 _SUPPORT_RTOL = 1e-10
 # Working-set schedule (measured on paper, paper-like and shell data; see
 # bench/README.md).
-ROUND0_FRACTION = 0.5   # round-0 sample size as a share of max_points
+ROUND0_SIZE = 200       # round-0 sample size (at most half of max_points)
 ROUNDS = 2              # refinement rounds after round 0
 SLACK = 0.1             # candidates: margin < 1 + SLACK under the previous F
 ANCHOR_FRACTION = 0.1   # share of the budget for anchors beyond the margin
@@ -240,7 +240,7 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
     # subsampled, each round keeps those with the smallest keys, so successive
     # rounds keep the same points where they can and the rounds settle.
     key = rng.random(n)
-    ws0 = select_working_set(S, d, sigma, max(int(ROUND0_FRACTION * int(max_points)), 10), rng)
+    ws0 = select_working_set(S, d, sigma, max(min(ROUND0_SIZE, int(max_points) // 2), 10), rng)
     K0 = gaussian_kernel(S[ws0.index], S[ws0.index], sigma)
     out: list[DualFit] = []
     w0_prev, nu_prev = None, None

@@ -2,8 +2,9 @@
 
 The paper fixes sigma and nu by hand.  We choose them by validation on
 held-out points: a seeded, stratified split (``validation_fraction`` of each
-mode held out), a fit for every grid point on the rest, and the pair with the
-best balanced accuracy on the held-out points wins.  Balanced accuracy (mean
+mode held out; or k-fold cross-validation with ``cv_folds`` >= 2), a fit for
+every grid point on the rest, and the pair with the best balanced accuracy on
+the held-out points wins.  Balanced accuracy (mean
 of the two per-mode recalls) is the score because mode-j points are a few
 percent of B_ij: plain accuracy would reward "always mode i".  Ties -- common,
 since a few dozen held-out mode-j points give a coarse score -- are broken by
@@ -30,9 +31,10 @@ NU_GRID = (1.0, 10.0, 100.0, 1000.0)
 MIN_VALIDATION_POINTS = 4
 DEFAULT_SIGMA = 0.7
 DEFAULT_NU = 100.0
-# Working-set refinement rounds per grid point: ranking the grid needs less
-# than the final fit (which uses planshift.svm_core.ROUNDS).
+# Working-set rounds and budget per grid point: ranking the grid needs less
+# than the final fit (which uses planshift.svm_core.ROUNDS and max_points).
 SEARCH_ROUNDS = 1
+SEARCH_MAX_POINTS = 400
 # One-standard-error rule (the smoothest model within one SE of the best):
 # measured both better and worse than plain best-score on our data sets, so off.
 ONE_SE_RULE = False
@@ -91,14 +93,36 @@ class Selection:
     scores: list = field(default_factory=list)
 
 
+def stratified_folds(d: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Fold number (0..k-1) of every point, each class dealt round-robin after a shuffle.
+
+    Examples
+    --------
+    >>> f = stratified_folds(np.array([1] * 6 + [-1] * 3), 3, np.random.default_rng(0))
+    >>> sorted(np.bincount(f[:6]).tolist()), sorted(np.bincount(f[6:]).tolist())
+    ([2, 2, 2], [1, 1, 1])
+    """
+    fold = np.empty(len(d), dtype=int)
+    for c in (1, -1):
+        idx = rng.permutation(np.flatnonzero(d == c))
+        fold[idx] = (np.arange(len(idx)) + int(rng.integers(k))) % k
+    return fold
+
+
 def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                            sigma_grid=None, nu_grid=None, class_weight="balanced",
-                           validation_fraction: float = 0.25, max_points=None,
-                           bias_scale: float = 1.0, solver_options=None,
+                           cv_folds: int = 1, validation_fraction: float = 0.25,
+                           max_points=None, bias_scale: float = 1.0, solver_options=None,
                            rng: np.random.Generator) -> Selection:
     """Pick (sigma, nu) by held-out balanced accuracy (see the module docstring).
 
-    A user-given ``sigma`` or ``nu`` is kept fixed and only the other is searched.
+    With ``cv_folds`` = 1 (default) one stratified ``validation_fraction``
+    split is held out.  With ``cv_folds`` >= 2 every point is held out once
+    (stratified k-fold) and the score is the balanced accuracy of the pooled
+    out-of-fold predictions.  With mode-j points a few percent of B_ij either
+    score is noisy (a few dozen held-out mode-j points); 3-fold CV was measured
+    to cost 3x the time without choosing better on our data sets (bench/README.md).  A
+    user-given ``sigma`` or ``nu`` is kept fixed and only the other is searched.
 
     Parameters
     ----------
@@ -107,7 +131,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
     sigma, nu : float or None
     sigma_grid, nu_grid : sequences or None (defaults ``SIGMA_GRID``, ``NU_GRID``)
     class_weight : see :func:`planshift.svm_core.class_weights`
-    validation_fraction : float in (0, 1)
+    cv_folds : int >= 1
+    validation_fraction : float in (0, 1), for ``cv_folds`` = 1
     max_points, bias_scale, solver_options : as for the final fit
     rng : numpy Generator
 
@@ -132,36 +157,52 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
         return Selection(float(sigma), float(nu), "fixed")
     sigmas = [float(sigma)] if sigma is not None else [float(s) for s in (sigma_grid or SIGMA_GRID)]
     nus = sorted([float(nu)] if nu is not None else [float(v) for v in (nu_grid or NU_GRID)])
-    tr, va = stratified_split(d, validation_fraction, rng)
-    n_min = min(min(np.sum(d[tr] == c), np.sum(d[va] == c)) for c in (1, -1))
+    k = max(1, int(cv_folds))
+    if k == 1:
+        tr, va = stratified_split(d, validation_fraction, rng)
+        fold = np.full(len(d), -1)
+        fold[va] = 0
+        n_min = min(min(np.sum(d[tr] == c), np.sum(d[va] == c)) for c in (1, -1))
+    else:
+        fold = stratified_folds(d, k, rng)
+        n_min = min(int(np.sum(d == c)) // k for c in (1, -1))
     if n_min < MIN_VALIDATION_POINTS:
         return Selection(float(sigma) if sigma is not None else DEFAULT_SIGMA,
                          float(nu) if nu is not None else DEFAULT_NU, "default")
-    c_tr = class_weights(d[tr], class_weight)
-    c_va = class_weights(d[va], "balanced")  # the score weighs the modes equally
-    rows, last_error = [], None
+    held = fold >= 0
+    search_points = None if max_points is None else min(int(max_points), SEARCH_MAX_POINTS)
+    c_va = class_weights(d[held], "balanced")  # the score weighs the modes equally
+    n_va = {c: int(np.sum(d[held] == c)) for c in (1, -1)}
     seed = int(rng.integers(2**63 - 1))
-    n_va = {c: int(np.sum(d[va] == c)) for c in (1, -1)}
+    rows, last_error = [], None
     for s in sigmas:
+        oof = np.zeros((len(nus), len(d)))  # out-of-fold margins d_k F(a_k)
+        n_sup = np.zeros(len(nus), dtype=int)
         try:
-            fits = fit_dual_path(S[tr], d[tr], c_tr, s, nus, max_points=max_points,
-                                 rng=np.random.default_rng(seed), bias_scale=bias_scale,
-                                 solver_options=solver_options, rounds=SEARCH_ROUNDS)
+            for f in range(k if k > 1 else 1):
+                tr, va = fold != f, fold == f
+                fits = fit_dual_path(S[tr], d[tr], class_weights(d[tr], class_weight), s, nus,
+                                     max_points=search_points, rng=np.random.default_rng(seed + f),
+                                     bias_scale=bias_scale, solver_options=solver_options,
+                                     rounds=SEARCH_ROUNDS)
+                for j, fit in enumerate(fits):
+                    oof[j, va] = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
+                    n_sup[j] += len(fit.support)
         except SolverError as exc:
             # One bad grid point must not sink the search; it is recorded.
             last_error = exc
             rows.extend({"sigma": s, "nu": v, "error": exc.status} for v in nus)
             continue
-        for v, fit in zip(nus, fits):
-            m = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
-            pred = np.where(m >= 0, d[va], -d[va])
-            recall = {c: float(np.mean(pred[d[va] == c] == c)) for c in (1, -1)}
+        for j, v in enumerate(nus):
+            m, dh = oof[j, held], d[held]
+            pred = np.where(m >= 0, dh, -dh)
+            recall = {c: float(np.mean(pred[dh == c] == c)) for c in (1, -1)}
             bacc = 0.5 * (recall[1] + recall[-1])
             # standard error of the balanced accuracy (binomial per class)
             se = 0.5 * float(np.sqrt(sum(recall[c] * (1 - recall[c]) / n_va[c] for c in (1, -1))))
             hinge = float(np.sum(c_va * np.maximum(0.0, 1.0 - m) ** 2) / np.sum(c_va))
             rows.append({"sigma": s, "nu": v, "bacc": bacc, "se": se, "hinge": hinge,
-                         "n_support": int(len(fit.support))})
+                         "n_support": int(round(n_sup[j] / max(k, 1)))})
     scored = [r for r in rows if "bacc" in r]
     if not scored:
         raise last_error
@@ -171,5 +212,4 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
         # sigma) whose score is within one standard error of the best
         near = [r for r in scored if r["bacc"] >= best["bacc"] - best["se"]]
         best = min(near, key=lambda r: (r["nu"], -r["sigma"], -r["bacc"]))
-    best = (best["sigma"], best["nu"])
-    return Selection(best[0], best[1], "validation", rows)
+    return Selection(best["sigma"], best["nu"], "validation", rows)
