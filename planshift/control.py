@@ -93,11 +93,14 @@ class Controller:
         m = self.model
         chain, k = self.chain, self.k
         if self.sub in ("route", "touch"):
-            nxt = chain[k + 1]
-            if mode is not None and mode == m.tip_mode(nxt):  # the planned transition happened
-                lower = chain[k]
-                self.anchors[lower] = (y[m.groups[lower]].copy(), y[m.groups[nxt]].copy())
-                self.k += 1
+            # the planned transition happened — possibly straight into a deeper mode of the
+            # chain (the object was already touching the next one): skip to that stage
+            deeper = [j for j in range(k + 1, len(chain)) if mode is not None and mode == m.tip_mode(chain[j])]
+            if deeper:
+                for j in range(k, deeper[0]):
+                    lower, nxt = chain[j], chain[j + 1]
+                    self.anchors[lower] = (y[m.groups[lower]].copy(), y[m.groups[nxt]].copy())
+                self.k = deeper[0]
                 self.sub = "target" if self.k == len(chain) - 1 else "route"
                 self.ways, self.best, self.since, self.lost = None, np.inf, 0, 0
                 return None

@@ -31,6 +31,7 @@ STAGING = 0.05  # distance of the staging point outside the via point, along the
 # from its start to the disc (≈0.5) and push the disc on (the paper's budget).
 APPROACH_STEP = 0.035
 PUSH_STEP = 0.025
+LATERAL = 0.06  # sideways jitter of an exploratory contact along the face
 
 
 class Explorer:
@@ -114,6 +115,8 @@ class Explorer:
         i = int(idx[self.rng.integers(len(idx))])
         p, sign = seen[i], float(signs[i]) or 1.0
         n = b.push_normal(m.maps[h], np.array([sign]))
+        if len(p) == 2:  # try new contacts beside the known ones: heights become diverse
+            p = p + self.rng.uniform(-LATERAL, LATERAL) * np.array([-n[1], n[0]])
         hand = y[m.groups[0]]
         ways = route(m, hand, p + STAGING * n, object_disc(m, b, y))
         return {"tip": h, "stage": "pre", "point": p, "normal": n, "boundary": b, "sign": sign,

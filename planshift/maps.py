@@ -16,8 +16,9 @@ from planshift.mapping import KinematicMap, PushMap, _damped_pinv_solve
 class Kinematics(KinematicMap):
     """θ → hand, with ``dtheta(theta, dhand)``: the joint step realising a hand step (III.11 to U)."""
 
-    def dtheta(self, theta, dhand) -> np.ndarray:
-        return self.inverse_step(theta, dhand)
+    def dtheta(self, theta, dhand, max_step: float | None = None) -> np.ndarray:
+        # bounding the step here keeps its direction; the world would clip each joint apart
+        return self.inverse_step(theta, dhand, max_step=max_step)
 
 
 class GroupMap(PushMap):

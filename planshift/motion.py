@@ -95,5 +95,5 @@ class ChainMotion:
                     d_low, ok = keep_mode(x, d_low, [(chk, x + shift, sel)], self.cfg)
                     kept &= ok
             dy[lower] = d_low
-        dtheta = L.kin.dtheta(theta, dy[chain[0]])
+        dtheta = L.kin.dtheta(theta, dy[chain[0]], max_step=L.scene.max_joint_step)
         return StepResult(dtheta=dtheta, dy=dy, kept=kept)

@@ -191,8 +191,9 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
 
     Candidates are the observed contacts whose push moved the pushed group that way and
     pushed straight (pusher motion along the push), moved to the pushed group's present
-    position; the one nearest their median (mid-face, away from corners) is refined by
-    min ‖p − p₀‖² s.t. F([p; y_pushed]) = 0 — the via point on the SVM boundary.
+    position; the middle of the face they describe (away from corners) is refined by
+    min t² s.t. F([p₀ + t·n; y_pushed]) = 0 — the via point on the SVM boundary, moved along the
+    push normal only.
     """
     y_pushed = y[b.pushed_cols]
     gmap = model.maps[b.pushed]
@@ -205,11 +206,20 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
     straight = np.abs(u @ -n_out) > 0.9 if seen.shape[1] > 1 else np.ones(len(seen), bool)
     cand = seen[match & straight] if np.any(match & straight) else seen[match]
-    p0 = cand[np.argmin(np.linalg.norm(cand - np.median(cand, axis=0), axis=1))]
+    # the middle of the face: on the face line (median along the normal), halfway across the
+    # contacts' lateral extent — corners slip, and contacts often cluster near both corners
+    if cand.shape[1] > 1:
+        lat = np.array([-n_out[1], n_out[0]]) if cand.shape[1] == 2 else np.zeros(cand.shape[1])
+        c_n = float(np.median(cand @ n_out))
+        lc = cand @ lat
+        c_l = 0.5 * (np.percentile(lc, 10) + np.percentile(lc, 90))
+        p0 = c_n * n_out + c_l * lat
+    else:
+        p0 = np.median(cand, axis=0)
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
             "contacts": int(len(cand))}
     try:
-        p = _project(model, b, p0, y_pushed)
+        p = _project(model, b, p0, y_pushed, n_out)
         info["refined"] = True
     except SolverError as exc:
         p = p0
@@ -223,21 +233,25 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
 _SOLVERS: dict = {}
 
 
-def _project(model, b, p0, y_pushed):
-    """Nearest point to p0 on F([p; y_pushed]) = 0 (CasADi/IPOPT, one solver per boundary)."""
+def _project(model, b, p0, y_pushed, n):
+    """The point p0 + t·n on F([p; y_pushed]) = 0 nearest p0 (CasADi/IPOPT, one solver per boundary).
+
+    Along the push normal only: where to touch across the face comes from the observed
+    contacts; F says how close to the face the contact begins.
+    """
     key = (b.uid, "project")
+    dim = len(b.pusher_cols)
     if key not in _SOLVERS:
-        dim = len(b.pusher_cols)
-        p = ca.SX.sym("p", dim)
-        prm = ca.SX.sym("prm", dim + len(b.pushed_cols))
+        t = ca.SX.sym("t")
+        prm = ca.SX.sym("prm", 2 * dim + len(b.pushed_cols))  # p0, n, y_pushed
+        p = prm[:dim] + t * prm[dim:2 * dim]
         F = b.casadi()
-        nlp = {"x": p, "p": prm, "f": ca.sumsqr(p - prm[:dim]),
-               "g": F(ca.vertcat(p, prm[dim:])) / b.f_range}
+        nlp = {"x": t, "p": prm, "f": t**2, "g": F(ca.vertcat(p, prm[2 * dim:])) / b.f_range}
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 50}
         _SOLVERS[key] = ca.nlpsol(f"via_{len(_SOLVERS)}", "ipopt", nlp, opts)
     solver = _SOLVERS[key]
-    res = solver(x0=p0, p=np.concatenate([p0, y_pushed]), lbg=0.0, ubg=0.0)
+    res = solver(x0=0.0, p=np.concatenate([p0, n, y_pushed]), lbg=0.0, ubg=0.0, lbx=-0.1, ubx=0.1)
     status = solver.stats()["return_status"]
     if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
         raise SolverError(f"via-point NLP did not converge: {status}", solver="ipopt", status=status)
-    return np.asarray(res["x"], float).reshape(-1)
+    return np.asarray(p0, float) + float(np.asarray(res["x"]).reshape(-1)[0]) * np.asarray(n, float)
