@@ -164,7 +164,7 @@ def _via_points(model, y, chain, g, goal):
     for k in range(len(links) - 1, -1, -1):
         pusher, pushed = links[k]
         b = model.boundary_between(pusher, pushed)
-        if b is None or not b.curves or pushed not in model.maps:
+        if b is None or b.contact_x is None or not len(b.contact_x) or pushed not in model.maps:
             raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}")
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
