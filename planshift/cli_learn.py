@@ -32,7 +32,9 @@ def _cmd_learn(args: argparse.Namespace) -> int:
                   progress=None if args.quiet else _progress_printer())
     if args.out:
         model.save(args.out)
-    emit(model.summary())
+    summary = model.summary()
+    summary["observation_labels"] = model.scene.observation_labels()  # ground truth, for people and tests
+    emit(summary)
     return 0
 
 

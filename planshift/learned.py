@@ -74,6 +74,13 @@ class Boundary:
             except (SolverError, PlanshiftError) as exc:
                 self.curve_errors[lab] = str(exc)
                 continue
+            # III-E's check: a curve whose nodes are not on F = 0 (|F| ≥ 5 % of F's range)
+            # does not parameterise the boundary; it is rejected and reported, not kept
+            bad = [p for p in parts if not p.ok]
+            if bad:
+                worst = max(p.rel_F_max for p in bad)
+                self.curve_errors[lab] = f"rejected: node |F| up to {worst:.1%} of F's range"
+                parts = [p for p in parts if p.ok]
             if parts:
                 self.curves[lab] = parts
 
