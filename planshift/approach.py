@@ -37,27 +37,46 @@ def _segment_hits(a, b, c, r) -> bool:
 
 
 def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, float], *, margin: float = 0.08) -> list[np.ndarray]:
-    """Waypoints from ``hand`` to ``staging`` that keep outside the object's disc."""
+    """Waypoints from ``hand`` to ``staging`` that keep outside the object's disc.
+
+    The shortest path in the visibility graph of the hand, the staging point and 24 points
+    on the inflated circle around the object that lie in the hand's reachable region R:
+    one waypoint is not always enough (the disc overstates a box's corners).
+    """
     c, r = disc
     r_out = r + margin
     core = 0.85 * r  # the curves run a hand radius outside the object: its core is inside them
     if not _segment_hits(hand, staging, c, core):
         return [staging]
     hand_reach = _hand_reach_points(model)
-    best = None
-    for ang in np.linspace(0, 2 * np.pi, 24, endpoint=False):
-        w = c + r_out * np.array([np.cos(ang), np.sin(ang)])
-        if _segment_hits(hand, w, c, core) or _segment_hits(w, staging, c, core):
-            continue
-        if hand_reach is not None and np.min(np.linalg.norm(hand_reach - w, axis=1)) > 2 * model.settings.reach_radius:
-            continue  # never observed the hand there: outside R
-        length = float(np.linalg.norm(w - hand) + np.linalg.norm(staging - w))
-        if best is None or length < best[0]:
-            best = (length, w)
-    if best is None:  # two waypoints: go out radially first, then around
+    ring = [c + r_out * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 24, endpoint=False)]
+    if hand_reach is not None:
+        ring = [w for w in ring if np.min(np.linalg.norm(hand_reach - w, axis=1)) <= 2 * model.settings.reach_radius]
+    nodes = [np.asarray(hand, float), *ring, np.asarray(staging, float)]
+    n = len(nodes)
+    dist = np.full(n, np.inf)
+    prev = [-1] * n
+    dist[0] = 0.0
+    done = np.zeros(n, bool)
+    for _ in range(n):  # Dijkstra on a complete graph of a few dozen nodes
+        i = int(np.argmin(np.where(done, np.inf, dist)))
+        if not np.isfinite(dist[i]) or i == n - 1:
+            break
+        done[i] = True
+        for j in range(n):
+            if done[j] or _segment_hits(nodes[i], nodes[j], c, core):
+                continue
+            d = dist[i] + float(np.linalg.norm(nodes[j] - nodes[i]))
+            if d < dist[j]:
+                dist[j], prev[j] = d, i
+    if not np.isfinite(dist[-1]):  # no clear path: go out radially first, then on
         out = c + r_out * (hand - c) / (np.linalg.norm(hand - c) + 1e-12)
         return [out, staging]
-    return [best[1], staging]
+    path, k = [], n - 1
+    while k > 0:
+        path.append(nodes[k])
+        k = prev[k]
+    return path[::-1]
 
 
 def _hand_reach_points(model):
