@@ -160,6 +160,7 @@ def _via_points(model, y, chain, g, goal):
     """
     links = list(zip(chain, chain[1:]))
     nxt_goal = goal
+    total = np.asarray(goal) - y[model.groups[chain[-1]]]  # the pushed group's whole displacement
     points: dict[int, tuple] = {}
     for k in range(len(links) - 1, -1, -1):
         pusher, pushed = links[k]
@@ -168,9 +169,11 @@ def _via_points(model, y, chain, g, goal):
             raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}")
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
-        point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want)
+        point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
         points[k] = (point, info)
         nxt_goal = point
+        # the pusher travels to its via point, then along with everything it pushes (III.11)
+        total = (point - y[b.pusher_cols]) + model.maps[pushed].dlower_global(total)
     via, predicted = [], []
     for k, (pusher, pushed) in enumerate(links):
         point, info = points[k]
@@ -186,7 +189,8 @@ def _via_points(model, y, chain, g, goal):
     return via, predicted
 
 
-def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarray) -> tuple[np.ndarray, dict]:
+def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarray, *,
+              pushed_total: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """The via point on boundary ``b`` that pushes the pushed group in direction ``want``.
 
     Candidates are the observed contacts whose push moved the pushed group that way and
@@ -208,16 +212,31 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     cand = seen[match & straight] if np.any(match & straight) else seen[match]
     # the middle of the face: on the face line (median along the normal), halfway across the
     # contacts' lateral extent — corners slip, and contacts often cluster near both corners
-    if cand.shape[1] > 1:
-        lat = np.array([-n_out[1], n_out[0]]) if cand.shape[1] == 2 else np.zeros(cand.shape[1])
+    if cand.shape[1] == 2:
+        lat = np.array([-n_out[1], n_out[0]])
         c_n = float(np.median(cand @ n_out))
         lc = cand @ lat
-        c_l = 0.5 * (np.percentile(lc, 10) + np.percentile(lc, 90))
-        p0 = c_n * n_out + c_l * lat
+        lo, hi = np.percentile(lc, 10), np.percentile(lc, 90)
+        c_l = 0.5 * (lo + hi)
+        # "inside the reachable region" (DESIGN 10): where the pusher ends after the whole
+        # push must be a place it has reached; among those, the face's middle
+        best = None
+        for l in np.linspace(lo, hi, 9):
+            q = c_n * n_out + l * lat
+            miss = 0.0
+            if pushed_total is not None and b.pusher == 0:
+                end = q + gmap.dlower_global(pushed_total)
+                miss = max(0.0, model.reach.distance((model.tip_mode(0),), (), end) - model.reach.radius[0])
+            score = (round(miss, 3), abs(l - c_l))
+            if best is None or score < best[0]:
+                best = (score, q)
+        p0 = best[1]
+        info_reach = best[0][0]
     else:
         p0 = np.median(cand, axis=0)
+        info_reach = 0.0
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
-            "contacts": int(len(cand))}
+            "contacts": int(len(cand)), "end_outside_reach": info_reach}
     try:
         p = _project(model, b, p0, y_pushed, n_out)
         info["refined"] = True
