@@ -13,6 +13,9 @@ import numpy as np
 from planshift.mapping import KinematicMap, PushMap, _damped_pinv_solve
 
 
+MIN_SUPPORT = 5.0  # effective number of nearby pushing steps below which the global fit is used
+
+
 class Kinematics(KinematicMap):
     """θ → hand, with ``dtheta(theta, dhand)``: the joint step realising a hand step (III.11 to U)."""
 
@@ -31,7 +34,10 @@ class GroupMap(PushMap):
         return self.fit(x, np.asarray(y_low) - y_low_prev, np.asarray(y_up) - y_up_prev)
 
     def dlower(self, y_low, y_up, dy_up) -> np.ndarray:
-        return self.transform(np.concatenate([np.ravel(y_low), np.ravel(y_up)]), np.ravel(dy_up))
+        x = np.concatenate([np.ravel(y_low), np.ravel(y_up)])
+        if self.support(x) < MIN_SUPPORT:  # few pushes seen here: the local fit is a guess
+            return self.dlower_global(dy_up)
+        return self.transform(x, np.ravel(dy_up))
 
     def dlower_global(self, dy_up) -> np.ndarray:
         """The global robust fit's inverse: for moving a contact far (no local extrapolation)."""

@@ -92,7 +92,11 @@ class ChainMotion:
                     shift = np.concatenate([np.zeros(n_lo), dy[upper]])
                     sel = np.vstack([np.eye(n_lo), np.zeros((len(x) - n_lo, n_lo))])
                     chk = BoundaryCheck(b.F, b.gradF, n_lo, -1, b.f_range, "lower")
-                    d_low, ok = keep_mode(x, d_low, [(chk, x + shift, sel)], self.cfg)
+                    corrected, ok = keep_mode(x, d_low, [(chk, x + shift, sel)], self.cfg)
+                    # a correction that turns the push around can never keep a push contact
+                    # (F's gradient is wrong there): keep the wished step instead
+                    if float(corrected @ d_low) > 0:
+                        d_low = corrected
                     kept &= ok
             dy[lower] = d_low
         dtheta = L.kin.dtheta(theta, dy[chain[0]], max_step=L.scene.max_joint_step)
