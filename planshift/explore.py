@@ -21,9 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.approach import contact_quality, object_disc, route
+from planshift.approach import object_disc, route
 from planshift.errors import PlanshiftError
-from planshift.reach import bin_centre
 from planshift.motion import ChainMotion
 
 STAGING = 0.05  # distance of the staging point outside the via point, along the normal
@@ -51,7 +50,6 @@ class Explorer:
             self.disc.observe(obs.y, theta=obs.theta, new_episode=True)
             plan = None
             for _ in range(min(scene.episode_length - 1, steps - t)):
-                m = self.model
                 if plan is None:
                     plan = self._choose(obs.y, deepest)
                 if plan is None:
@@ -125,7 +123,6 @@ class Explorer:
     def _act(self, plan, obs):
         m, st = self.model, self.model.settings
         y, th = obs.y, obs.theta
-        b = plan["boundary"]
         hand = y[m.groups[0]]
         if plan["stage"] == "pre":
             d = plan["ways"][0] - hand
@@ -146,12 +143,6 @@ class Explorer:
         allow = frozenset(m.pushed_by(tip)) if plan["deepest"] else frozenset()
         r = self.motion.step(y, th, tip, dy, allow_touch=allow, anchors=plan["anchor"])
         return r.dtheta, (m.tip_mode(tip), *[m.tip_mode(h) for h in allow])
-
-    def _push_sign(self, tip, y, contact, normal) -> float:
-        """Sign of the tip group's motion that moves the pusher into the face (along −normal)."""
-        m = self.model
-        probe = m.maps[tip].dlower(contact, y[m.groups[tip]], np.ones(len(m.groups[tip])))
-        return 1.0 if float(probe @ -np.asarray(normal)) >= 0 else -1.0
 
     def _toward_next(self, h, y) -> float:
         """+1/−1: the direction of group h toward where a group it pushes was seen to start moving."""

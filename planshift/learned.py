@@ -92,17 +92,6 @@ class Boundary:
         best = min(self.curves, key=lambda lab: float(np.linalg.norm(bin_centre(lab, self.bin_width) - y_pushed)))
         return best, self.curves[best]
 
-    def transfer(self, point: np.ndarray, lab: str, y_pushed_now: np.ndarray, group_map) -> np.ndarray:
-        """Move a bin's boundary point to where the pushed group is now (ours, not the paper's).
-
-        A curve is fitted at its bin's centre; the object lies anywhere in the bin.  The
-        learned mapping says how the pusher's contact moves with the pushed group (III.11),
-        so the point is shifted by f̃(Δ) for Δ = y_now − centre instead of being used as is.
-        """
-        centre = bin_centre(lab, self.bin_width)
-        delta = np.asarray(y_pushed_now, float).reshape(-1) - centre
-        return np.asarray(point, float) + group_map.dlower_global(delta)
-
     def contacts_now(self, y_pushed_now: np.ndarray, group_map) -> np.ndarray:
         """Every observed contact, moved to where the pushed group is now with the mapping (III.11)."""
         if self.contact_x is None or not len(self.contact_x):
@@ -133,12 +122,6 @@ class Boundary:
         """
         d = group_map.dlower_global(np.sign(dv))
         return -d / (np.linalg.norm(d) + 1e-12)
-
-    def normal(self, point: np.ndarray, y_pushed: np.ndarray) -> np.ndarray:
-        """Unit ∇F in the pusher's space at ``point``: it points to the lower mode's side."""
-        x = np.concatenate([np.ravel(point), np.ravel(y_pushed)])
-        g = self.gradF(x)[: len(self.pusher_cols)]
-        return g / (np.linalg.norm(g) + 1e-12)
 
     def label_of(self, y: np.ndarray, *, s_step: float = 1.0) -> tuple[str, str]:
         """Identification (ℓ_s, ℓ_y) of a transition observed at y (III.27–III.28)."""

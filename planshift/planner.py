@@ -27,7 +27,8 @@ import numpy as np
 
 from planshift.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
-from planshift.reach import bin_centre, bin_label
+from planshift.reach import bin_label
+from planshift.world import finite_vector
 
 
 @dataclass
@@ -80,18 +81,6 @@ def parse_target(target, n_obs: int) -> dict[int, float]:
     return out
 
 
-def _vector(v, n: int, name: str) -> np.ndarray:
-    try:
-        a = np.asarray(v, float).reshape(-1)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{name} must be a list of {n} numbers") from None
-    if a.shape != (n,):
-        raise InvalidInputError(f"{name} must have {n} entries, got {a.size}")
-    if not np.all(np.isfinite(a)):
-        raise InvalidInputError(f"{name} must be finite (no NaN or infinity)")
-    return a
-
-
 def plan(model, *, observation, joints, target) -> Plan:
     """Plan for ``target`` from the current observation (Alg. II, steps 1–3, and via points).
 
@@ -103,8 +92,8 @@ def plan(model, *, observation, joints, target) -> Plan:
     import time
 
     t0 = time.perf_counter()
-    y = _vector(observation, model.scene.n_observations, "observation")
-    _vector(joints, model.scene.arm.n_joints, "joints")
+    y = finite_vector(observation, model.scene.n_observations, "observation")
+    finite_vector(joints, model.scene.arm.n_joints, "joints")
     tgt = parse_target(target, len(y))
     # step 1: the owning group and the target mode
     idx = sorted(tgt)

@@ -42,7 +42,7 @@ import inspect
 import numpy as np
 
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
-from planshift.svm_core import class_weights, fit_dual_path, margins
+from planshift.svm_core import class_weights, fit_dual_path
 from planshift.svm_kernel import (FeatureScaler, kernel_expansion,
                                   kernel_expansion_gradient)
 from planshift.svm_qp import LSVMSolution

@@ -176,12 +176,12 @@ class World:
         options = dict(options or {})
         s = self.scene
         if "posture" in options:
-            theta = _finite_vector(options["posture"], self.n_joints, "posture")
+            theta = finite_vector(options["posture"], self.n_joints, "posture")
         else:
             theta = np.array(s.arm.initial_postures[self._rng.integers(len(s.arm.initial_postures))], float)
         theta = np.clip(theta, self._lo, self._hi)
         if "objects" in options:
-            qs = _finite_vector(options["objects"], len(s.objects), "objects")
+            qs = finite_vector(options["objects"], len(s.objects), "objects")
         else:
             qs = np.array([o.initial if isinstance(o.initial, float) else self._rng.uniform(*o.initial)
                            for o in s.objects], float)
@@ -201,7 +201,7 @@ class World:
         ------
         InvalidInputError : Δθ of the wrong length or not finite.
         """
-        dtheta = _finite_vector(dtheta, self.n_joints, "dtheta")
+        dtheta = finite_vector(dtheta, self.n_joints, "dtheta")
         m = self.scene.max_joint_step
         theta = self._arm.getPositions()
         target = np.clip(theta + np.clip(dtheta, -m, m), self._lo, self._hi)
@@ -234,7 +234,8 @@ class World:
         return Observation(theta=self.joint_angles(), y=y, y_true=y_true, step=self._t)
 
 
-def _finite_vector(v, n: int, name: str) -> np.ndarray:
+def finite_vector(v, n: int, name: str) -> np.ndarray:
+    """``v`` as a float vector of length ``n``; InvalidInputError naming ``name`` otherwise (NaN/inf too)."""
     try:
         arr = np.asarray(v, dtype=float).reshape(-1)
     except (TypeError, ValueError):

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Path, Query, Response, status
 from service.core import n_joints, n_observations
 from service.deps import CoreDep
 from service.problems import problem_responses
-from service.schemas import Id, ModelBrief, ModelCreate, ModelCreated, ModelList, ModelPublic
+from service.schemas import ModelBrief, ModelCreate, ModelCreated, ModelList, ModelPublic
 from service.store import ModelRow
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
