@@ -39,7 +39,8 @@ def _st() -> list[str]:
         return [str(exe)]
     if shutil.which("st"):
         return ["st"]
-    pytest.skip("schemathesis is not installed (pip install schemathesis)")
+    # a declared test dependency (pyproject [test]): missing means a broken set-up, not a skip
+    pytest.fail("schemathesis is not installed: run the README's test command (make test)")
 
 
 CONFIG = """
