@@ -30,6 +30,8 @@ from planshift.svm import BoundarySVM
 from planshift.world import World
 
 MAX_STEPS = 100_000
+# Working-set cap of the boundary SVMs fitted during learning (see _fit).
+LEARN_MAX_POINTS = 1000
 
 
 @dataclass(frozen=True)
@@ -154,7 +156,13 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
                 continue
             if refit_boundaries == "new" and (bd.pusher, bd.pushed) in boundaries:
                 continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
-            svm = BoundarySVM(random_state=seed).fit(bd.x, bd.d)
+            # The planner and mode keeping use F's shape near the contacts, which
+            # held-out accuracy does not measure: with the SVM's faster defaults
+            # (400 points, nearest-first subsampling) random disc targets
+            # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
+            # (bench/README.md), so learning keeps the validated working sets.
+            svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS,
+                              near_fraction=0.0).fit(bd.x, bd.d)
             F = svm.decision_function(bd.x)
             nl = len(groups[bd.pusher])
             b = Boundary(lower=lo, upper=up, pusher=bd.pusher, pushed=bd.pushed,

@@ -18,8 +18,9 @@ What we add to the paper, and why:
   with margin d_k F(a_k) < 1 carry dual weight, so with more than
   ``max_points`` points the QP is solved in rounds on a working set
   (:mod:`planshift.svm_reduce`): a stratified, class-balanced importance
-  sample first, then the points the previous F puts inside the margin, plus a
-  few weighted anchors.  When everything that can carry weight fits, the
+  sample first, then the points the previous F puts inside the margin (if
+  they are too many: those nearest F = 0, and a weighted sample of the
+  rest), plus a few weighted anchors.  When everything that can carry weight fits, the
   answer is *certified* optimal for the paper's QP on all points
   (``reduction_["certified"]``); otherwise it is the QP of an unbiased,
   importance-weighted subsample, and ``reduction_`` says how many left-out
@@ -112,8 +113,16 @@ class BoundarySVM:
         At most this many points go into the QP (:mod:`planshift.svm_reduce`).
         The working set itself is as large as the set of points that can carry
         dual weight -- a few hundred on the paper's boundary data -- and only
-        when that exceeds the cap is it subsampled.  None = all points (the
-        paper's exact QP, O(n^3)).
+        when that exceeds the cap is it subsampled (those nearest the zero
+        set kept, the rest importance-weighted).  400 was measured to keep
+        held-out balanced accuracy within 0.3 points of the 1000-point cap on
+        the shell sets at a sixth of the time (bench/README.md).  None = all
+        points (the paper's exact QP, O(n^3)).
+    near_fraction : float in [0, 1]
+        When candidates are subsampled, the share of each mode's budget kept
+        nearest the zero set of F with weight 1 (the rest is an
+        importance-weighted uniform sample); 0 = uniform subsampling.  Used by
+        the hyperparameter search and the final fit alike.
     scaling : "isotropic", "standard" or "none"
         Feature scaling (:class:`planshift.svm_kernel.FeatureScaler`).
     bias_scale : float
@@ -171,14 +180,16 @@ class BoundarySVM:
     (-1, 1)
     """
 
-    def __init__(self, *, sigma=None, nu=None, class_weight="balanced", max_points=1000,
-                 scaling="isotropic", bias_scale=1.0, cv_folds=1, validation_fraction=0.25,
+    def __init__(self, *, sigma=None, nu=None, class_weight="balanced", max_points=400,
+                 near_fraction=0.5, scaling="isotropic", bias_scale=1.0, cv_folds=1,
+                 validation_fraction=0.25,
                  sigma_grid=None, nu_grid=None, tol=1e-4, kkt_tol=1e-3, max_iter=10000,
                  polish=True, random_state=0):
         self.sigma = sigma
         self.nu = nu
         self.class_weight = class_weight
         self.max_points = max_points
+        self.near_fraction = near_fraction
         self.scaling = scaling
         self.bias_scale = bias_scale
         self.cv_folds = cv_folds
@@ -215,6 +226,12 @@ class BoundarySVM:
         if self.max_points is not None and (int(self.max_points) != self.max_points
                                             or self.max_points < 2 * MIN_POINTS_PER_CLASS):
             raise InvalidInputError(f"max_points must be an integer >= {2 * MIN_POINTS_PER_CLASS} or None")
+        try:
+            near_ok = 0.0 <= float(self.near_fraction) <= 1.0
+        except (TypeError, ValueError):
+            near_ok = False
+        if not near_ok:
+            raise InvalidInputError(f"near_fraction must lie in [0, 1], got {self.near_fraction!r}")
         if not (0.0 < float(self.validation_fraction) < 1.0):
             raise InvalidInputError("validation_fraction must lie in (0, 1)")
         if int(self.cv_folds) != self.cv_folds or not 1 <= self.cv_folds <= 20:
@@ -277,11 +294,13 @@ class BoundarySVM:
             S, y, sigma=self.sigma, nu=self.nu, sigma_grid=self.sigma_grid,
             nu_grid=self.nu_grid, class_weight=self.class_weight, cv_folds=int(self.cv_folds),
             validation_fraction=float(self.validation_fraction), max_points=max_points,
-            bias_scale=float(self.bias_scale), solver_options=self._solver_options(), rng=rng)
+            bias_scale=float(self.bias_scale), solver_options=self._solver_options(), rng=rng,
+            near_fraction=float(self.near_fraction))
         c = class_weights(y, self.class_weight)
         fit = fit_dual_path(S, y, c, selection.sigma, [selection.nu], max_points=max_points,
                             rng=rng, bias_scale=float(self.bias_scale),
-                            solver_options=self._solver_options())[0]
+                            solver_options=self._solver_options(),
+                            near_fraction=float(self.near_fraction))[0]
         self.scaler_ = scaler
         self.sigma_ = float(selection.sigma)
         self.nu_ = float(selection.nu)

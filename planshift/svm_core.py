@@ -13,7 +13,8 @@ import numpy as np
 from planshift.errors import InvalidInputError
 from planshift.svm_kernel import gaussian_kernel, kernel_expansion
 from planshift.svm_qp import LSVMSolution, solve_lsvm_dual
-from planshift.svm_reduce import WorkingSet, refine_working_set, select_working_set
+from planshift.svm_reduce import (NEAR_FRACTION, WorkingSet, refine_working_set,
+                                  select_working_set)
 
 # A dual variable this small relative to the largest is OSQP round-off, not a
 # support vector; dropping it changes F by < m * 1e-10 * max(w) * (1 + b^2).
@@ -22,8 +23,11 @@ _SUPPORT_RTOL = 1e-10
 # bench/README.md).
 ROUND0_SIZE = 200       # round-0 sample size (at most half of max_points)
 ROUNDS = 2              # refinement rounds after round 0
+EXTRA_ROUNDS = 3        # more while the set is exact but not yet certified
 SLACK = 0.1             # candidates: margin < 1 + SLACK under the previous F
 ANCHOR_FRACTION = 0.1   # share of the budget for anchors beyond the margin
+# Iteration cap of a refinement round (typical: 50-2500; see fit_dual_path).
+LENIENT_MAX_ITER = 5000
 # Round 0 only ranks points for round 1: it may stop at a looser KKT residual.
 ROUND0_KKT_TOL = 1e-2
 # A refinement that would change at most this share of the working set (and
@@ -171,7 +175,9 @@ def _fit_all(S, d, c, sigma, nus, bias_scale, opts) -> list[DualFit]:
 def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
                   nus: list[float], *, max_points: int | None, rng: np.random.Generator,
                   bias_scale: float = 1.0, solver_options: dict | None = None,
-                  rounds: int | None = None, slack: float | None = None) -> list[DualFit]:
+                  rounds: int | None = None, slack: float | None = None,
+                  near_fraction: float = NEAR_FRACTION,
+                  extra_rounds: int | None = None) -> list[DualFit]:
     """Fit at one sigma and several nu (working-set rounds, warm starts).
 
     * ``n <= max_points`` (or ``max_points`` None): one QP on all points, the
@@ -181,7 +187,10 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
       evaluates the margins of *all* points under the provisional F and solves
       on the points that can carry dual weight
       (:func:`planshift.svm_reduce.refine_working_set`), warm-started.  The
-      rounds stop early once the answer is certified optimal for the full QP.
+      rounds stop early once the answer is certified optimal for the full QP,
+      and run on (up to ``extra_rounds`` more) while every candidate fits but
+      left-out points still violate their margin.  A refinement round whose
+      ADMM stalls is retried on half the budget.
 
     Round 0 is shared across the nu values (same points, same kernel), and
     successive nu are warm-started from the previous one (w grows roughly in
@@ -204,6 +213,13 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
         Refinement rounds after round 0 (default ``ROUNDS``).
     slack : float or None
         Margin slack of the candidate set (default ``SLACK``).
+    near_fraction : float
+        Share of a subsampled class kept nearest the zero set
+        (:func:`planshift.svm_reduce.refine_working_set`).
+    extra_rounds : int or None
+        Further rounds allowed while the working set holds every candidate
+        but left-out points still violate their margin (default
+        ``EXTRA_ROUNDS``; the search passes 0).
 
     Returns
     -------
@@ -226,6 +242,7 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
     kkt_tol = float(opts.get("kkt_tol", 1e-3))
     n = len(d)
     rounds = ROUNDS if rounds is None else int(rounds)
+    extra_rounds = EXTRA_ROUNDS if extra_rounds is None else int(extra_rounds)
     slack = SLACK if slack is None else float(slack)
     if max_points is None or n <= max_points:
         return _fit_all(S, d, c, sigma, nus, bias_scale, opts)
@@ -235,7 +252,13 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
     # (Capping the iterations of early rounds instead was measured to ruin the
     # ranking: an unconverged ADMM iterate is a poor F.)
     prov = {**opts, "kkt_tol": max(kkt_tol, ROUND0_KKT_TOL), "max_passes": 2, "strict": False}
-    lenient = {**opts, "strict": False}
+    # A refinement round only shapes the next working set; on an ill-conditioned
+    # set (large nu and large importance weights) ADMM can stall, and five
+    # passes of max_iter were measured to take 40 s at 1000 points.  Two passes
+    # of at most LENIENT_MAX_ITER bound that; the last round is still solved
+    # strictly below.
+    lenient = {**opts, "strict": False, "max_passes": 2,
+               "max_iter": min(int(opts.get("max_iter", LENIENT_MAX_ITER)), LENIENT_MAX_ITER)}
     # One random key per point for the whole fit: when candidates must be
     # subsampled, each round keeps those with the smallest keys, so successive
     # rounds keep the same points where they can and the rounds settle.
@@ -263,21 +286,36 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
             anchors_idle = ws.anchor is None or not np.any(w[ws.anchor] > wtol)
             certified = bool(r >= 1 and ws.exact and anchors_idle and n_viol == 0)
             good = r >= 1 and sol.is_optimal(kkt_tol)
-            if good and (certified or r >= rounds):
+            # While every candidate fits and only left-out violators stand between
+            # this round and a certificate, more rounds converge to the full QP
+            # (with few support vectors and large nu, two rounds often end a few
+            # dozen violators short, which cost 0.5-3 points of accuracy).
+            limit = rounds + (extra_rounds if ws.exact and n_viol > 0 else 0)
+            if good and (certified or r >= limit):
                 break
-            if r >= rounds:  # the last round missed the tolerance: solve it strictly
+            if r >= limit:  # the last round missed the tolerance: solve it strictly
                 Kw = gaussian_kernel(S[ws.index], S[ws.index], sigma)
                 sol = solve_lsvm_dual(Kw, d[ws.index], c[ws.index] * ws.multiplicity, nu,
                                       bias_scale=bias_scale, initvals=w, **opts)
                 w = sol.w
                 continue  # sol now passes is_optimal (or solve raised)
-            ws_new = refine_working_set(m, d, int(max_points), key, slack, ANCHOR_FRACTION)
+            budget = int(max_points)
+            ws_new = refine_working_set(m, d, budget, key, slack, ANCHOR_FRACTION, near_fraction)
             if good and _settled(ws, ws_new):
                 break  # settled: the next QP would be (almost) the same one
-            Kw = gaussian_kernel(S[ws_new.index], S[ws_new.index], sigma)
-            sol = solve_lsvm_dual(Kw, d[ws_new.index], c[ws_new.index] * ws_new.multiplicity, nu,
-                                  bias_scale=bias_scale, initvals=_transfer(ws, w, ws_new),
-                                  **lenient)
+            while True:
+                Kw = gaussian_kernel(S[ws_new.index], S[ws_new.index], sigma)
+                sol = solve_lsvm_dual(Kw, d[ws_new.index], c[ws_new.index] * ws_new.multiplicity,
+                                      nu, bias_scale=bias_scale,
+                                      initvals=_transfer(ws, w, ws_new), **lenient)
+                # A stalled round (ADMM out of iterations: large nu on a large,
+                # importance-weighted set) gives an F that would pick a poor next
+                # set; retry it on half the points, which are better conditioned.
+                if sol.status == "solved" or budget // 2 < 2 * ROUND0_SIZE or ws_new.exact:
+                    break
+                budget //= 2
+                ws_new = refine_working_set(m, d, budget, key, slack, ANCHOR_FRACTION,
+                                            near_fraction)
             ws, w = ws_new, sol.w
             r += 1
         out.append(DualFit(sup, coef, offset, sol, ws, w, rounds=r + 1,

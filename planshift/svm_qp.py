@@ -203,7 +203,7 @@ def _kkt(Q: np.ndarray, w_raw: np.ndarray) -> tuple[np.ndarray, dict]:
 def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
                     bias_scale: float = 1.0, initvals: np.ndarray | None = None,
                     eps: float = 1e-4, max_iter: int = 10000, polish: bool = True,
-                    kkt_tol: float | None = 1e-3, max_passes: int = 3,
+                    kkt_tol: float | None = 1e-3, max_passes: int = 5,
                     osqp_settings: dict | None = None, strict: bool = True) -> LSVMSolution:
     """Solve the LSVM dual (III.9) with OSQP and check the answer.
 

@@ -23,7 +23,9 @@ data.  With more than ``max_points`` points the fit therefore runs in rounds
   points under the previous F decide; points beyond the margin are dropped
   (their w_k = 0 whatever their weight), the candidates are kept -- all of them
   with weight 1 if they fit, which makes the QP the full one restricted to the
-  points that can carry weight -- and a few weighted anchors guard the rest.
+  points that can carry weight; if not, those nearest the zero set of F
+  exactly and a weighted sample of the others -- and a few weighted anchors
+  guard the rest.
 
 When the last round kept every candidate, no anchor is active and no left-out
 point violates its margin, the answer is *certified* to be the optimum of the
@@ -39,6 +41,9 @@ from scipy.spatial import cKDTree
 # Stratum edges (in kernel widths) and relative sampling intensity per stratum.
 STRATUM_EDGES = (0.25, 0.5, 1.0, 2.0, 3.0)
 STRATUM_PRIORITY = (1.0, 0.8, 0.6, 0.4, 0.2, 0.1)
+# Share of a subsampled class's budget kept nearest the zero set of F
+# (refine_working_set); 0.3-0.6 measured alike on the shell sets, 0.8 worse.
+NEAR_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -185,7 +190,8 @@ def _balanced_budget(sizes: dict, total: int) -> dict:
 
 def refine_working_set(margin: np.ndarray, d: np.ndarray, max_points: int,
                        key: np.ndarray, slack: float = 0.1,
-                       anchor_fraction: float = 0.1) -> WorkingSet:
+                       anchor_fraction: float = 0.1,
+                       near_fraction: float = NEAR_FRACTION) -> WorkingSet:
     """Working set for the next round, from the margins d_k F(a_k) of a provisional fit.
 
     A point with margin > 1 at the optimum has w_k = 0 (KKT of III.9); its
@@ -214,6 +220,8 @@ def refine_working_set(margin: np.ndarray, d: np.ndarray, max_points: int,
     key : (n,) array of uniform random numbers (the sampling order)
     slack : float
     anchor_fraction : float in [0, 1)
+    near_fraction : float in [0, 1]
+        Share of each class's candidate budget kept nearest the zero set.
 
     Returns
     -------
@@ -247,10 +255,17 @@ def refine_working_set(margin: np.ndarray, d: np.ndarray, max_points: int,
     else:
         budget = _balanced_budget({c: len(v) for c, v in cand_by.items()}, cand_budget)
         for c, idx in cand_by.items():
-            chosen = _take_by_key(idx, budget[c], key)
-            keep.append(chosen)
-            mult.append(np.full(len(chosen), len(idx) / max(len(chosen), 1)))
-            anchor.append(np.zeros(len(chosen), bool))
+            # The points nearest the zero set (smallest |d_k F(a_k)|) fix where
+            # F = 0 lies, which is all the boundary curves and via points use:
+            # they are kept exactly.  The rest of the class's budget is a
+            # uniform, inverse-probability-weighted sample of the others.
+            n_near = min(len(idx), int(near_fraction * budget[c]))
+            order = np.lexsort((key[idx], np.abs(margin[idx])))
+            near, far = idx[order[:n_near]], idx[order[n_near:]]
+            chosen = _take_by_key(far, budget[c] - n_near, key)
+            keep += [near, chosen]
+            mult += [np.ones(len(near)), np.full(len(chosen), len(far) / max(len(chosen), 1))]
+            anchor += [np.zeros(len(near), bool), np.zeros(len(chosen), bool)]
     non_by = {c: np.flatnonzero(non & (d == c)) for c in (1.0, -1.0)}
     budget = _balanced_budget({c: len(v) for c, v in non_by.items()}, n_anchor)
     for c, idx in non_by.items():

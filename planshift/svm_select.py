@@ -23,6 +23,7 @@ import numpy as np
 
 from planshift.errors import SolverError
 from planshift.svm_core import class_weights, fit_dual_path, margins
+from planshift.svm_reduce import NEAR_FRACTION
 
 SIGMA_GRID = (0.25, 0.35, 0.5, 0.7, 1.0, 1.4)
 NU_GRID = (1.0, 10.0, 100.0, 1000.0)
@@ -113,7 +114,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                            sigma_grid=None, nu_grid=None, class_weight="balanced",
                            cv_folds: int = 1, validation_fraction: float = 0.25,
                            max_points=None, bias_scale: float = 1.0, solver_options=None,
-                           rng: np.random.Generator) -> Selection:
+                           rng: np.random.Generator,
+                           near_fraction: float = NEAR_FRACTION) -> Selection:
     """Pick (sigma, nu) by held-out balanced accuracy (see the module docstring).
 
     With ``cv_folds`` = 1 (default) one stratified ``validation_fraction``
@@ -133,7 +135,7 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
     class_weight : see :func:`planshift.svm_core.class_weights`
     cv_folds : int >= 1
     validation_fraction : float in (0, 1), for ``cv_folds`` = 1
-    max_points, bias_scale, solver_options : as for the final fit
+    max_points, bias_scale, solver_options, near_fraction : as for the final fit
     rng : numpy Generator
 
     Returns
@@ -184,7 +186,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                 fits = fit_dual_path(S[tr], d[tr], class_weights(d[tr], class_weight), s, nus,
                                      max_points=search_points, rng=np.random.default_rng(seed + f),
                                      bias_scale=bias_scale, solver_options=solver_options,
-                                     rounds=SEARCH_ROUNDS)
+                                     rounds=SEARCH_ROUNDS, near_fraction=near_fraction,
+                                     extra_rounds=0)
                 for j, fit in enumerate(fits):
                     oof[j, va] = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
                     n_sup[j] += len(fit.support)

@@ -23,6 +23,7 @@ from planshift.errors import (InvalidInputError, ModelFormatError, NotFittedErro
                               SolverError)
 from planshift.svm import BoundarySVM
 from planshift.svm_core import class_weights
+from planshift.svm_reduce import NEAR_FRACTION, refine_working_set
 from planshift.svm_select import balanced_accuracy, stratified_split
 from planshift.svm_synth import circle_data, paper_like_boundary_data, shell_data
 
@@ -115,6 +116,45 @@ def test_reduced_fit_reports_its_working_set(reduced):
         assert rep["left_out_violating"] == 0
     # support vectors are training rows, in original units
     assert np.array_equal(svm.support_vectors_, X[svm.support_])
+
+
+def test_subsampled_working_set_keeps_the_points_nearest_the_zero_set():
+    rng = np.random.default_rng(7)
+    n = 2000
+    d = np.where(rng.random(n) < 0.2, -1.0, 1.0)
+    margin = rng.uniform(-2.0, 3.0, n)           # about 60 % are candidates (< 1.1)
+    ws = refine_working_set(margin, d, 300, rng.random(n), slack=0.1, anchor_fraction=0.1)
+    assert not ws.exact and len(ws.index) <= 300
+    for c in (1.0, -1.0):
+        cand = np.flatnonzero((margin < 1.1) & (d == c))
+        kept = np.intersect1d(ws.index[~ws.anchor], cand)
+        exact = kept[ws.multiplicity[np.searchsorted(ws.index, kept)] == 1.0]
+        # the exactly kept ones are the nearest to F = 0 of their class ...
+        assert len(exact) >= int(NEAR_FRACTION * len(kept))
+        assert np.abs(margin[exact]).max() <= np.sort(np.abs(margin[cand]))[len(exact) - 1] + 1e-12
+        # ... and the weights still stand for every candidate (unbiased loss)
+        assert ws.multiplicity[np.searchsorted(ws.index, kept)].sum() == pytest.approx(len(cand))
+
+
+@pytest.mark.parametrize("sigma, nu, certified", [
+    (0.35, 1.0, False),   # ~2000 support vectors: the working set is a nearest-first sample
+    (0.7, 1.0, False),
+    (0.5, 100.0, True),   # few support vectors: rounds continue until the full QP is certified
+])
+def test_working_set_fit_is_as_accurate_as_libsvm(sigma, nu, certified):
+    """3000 shell points, working sets of at most 400: balanced accuracy >= libsvm's - 0.5 points."""
+    sklearn_svm = pytest.importorskip("sklearn.svm")
+    X, d = shell_data(3000, seed=3000)
+    Xt, dt = shell_data(20000, seed=3001)
+    ours = BoundarySVM(sigma=sigma, nu=nu, max_points=400, random_state=0).fit(X, d)
+    assert ours.reduction_["certified"] is certified and ours.reduction_["n_working"] <= 400
+    if certified:
+        assert ours.reduction_["left_out_violating"] == 0
+    lib = sklearn_svm.SVC(kernel="rbf", gamma=1.0 / sigma**2, C=nu,
+                          class_weight="balanced").fit(ours.scaler_.transform(X), d)
+    ours_bacc = balanced_accuracy(dt, ours.predict(Xt))
+    lib_bacc = balanced_accuracy(dt, lib.predict(ours.scaler_.transform(Xt)).astype(int))
+    assert ours_bacc >= lib_bacc - 0.005, (ours_bacc, lib_bacc)
 
 
 # ----------------------------------------------------------------------- derivatives
@@ -211,6 +251,9 @@ def test_error_cases_are_named_exceptions():
         BoundarySVM(sigma=-1.0).fit(X, d)
     with pytest.raises(InvalidInputError):
         BoundarySVM(class_weight="weird").fit(X, d)
+    for bad in (1.5, -0.1, np.nan, "half"):
+        with pytest.raises(InvalidInputError, match="near_fraction"):
+            BoundarySVM(sigma=1.0, nu=1.0, near_fraction=bad).fit(X, d)
     with pytest.raises(NotFittedError):
         BoundarySVM().decision_function(X)
     svm = BoundarySVM(sigma=1.0, nu=10.0).fit(X, d)
