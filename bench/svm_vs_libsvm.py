@@ -14,7 +14,8 @@ For each data set:
 One JSON line per data set: dataset, n, ours_s, libsvm_s (medians), ratio
 (median over repeats of ours/libsvm of the same repeat), ours_bacc, libsvm_bacc,
 plus sigma, nu, support-vector counts, our working-set report, and the same
-three numbers (fast_s, fast_ratio, fast_bacc) for ``max_points=400``.
+three numbers (learn_s, learn_ratio, learn_bacc) for the configuration learning uses
+(``max_points=1000, near_fraction=0``; see :mod:`planshift.learn`).
 
 Data sets: ``paper`` = ``tests/data/paper_boundary_12.npz`` (keys X (n, 3):
 hand x, hand y, box q; d (n,) +1/-1) when it exists, split 70/30 stratified;
@@ -27,6 +28,7 @@ boundary), each with a 20,000-point test set from another seed.
 Usage::
 
     PYTHONPATH=. python bench/svm_vs_libsvm.py [--repeats 5] [--datasets paper,synthetic-3000]
+    PYTHONPATH=. python bench/svm_vs_libsvm.py --grid --datasets paper   # every (sigma, nu)
 """
 from __future__ import annotations
 
@@ -49,7 +51,9 @@ from planshift.svm_select import balanced_accuracy, stratified_split  # noqa: E4
 from planshift.svm_synth import paper_like_boundary_data, shell_data  # noqa: E402
 
 PAPER_NPZ = ROOT / "tests" / "data" / "paper_boundary_12.npz"
-FAST_POINTS = 400  # working-set cap of the "fast" variant reported alongside
+# The configuration learning uses (planshift.learn: 1000 points, uniform
+# subsampling), reported alongside the defaults as learn_*.
+LEARN_KW = {"max_points": 1000, "near_fraction": 0.0}
 
 
 def load_dataset(name: str):
@@ -79,8 +83,8 @@ def run(name: str, repeats: int, seed: int = 0) -> dict:
     sigma, nu = auto.sigma_, auto.nu_
     # libsvm sees exactly the features our kernel sees
     S, St = auto.scaler_.transform(X), auto.scaler_.transform(Xt)
-    ours_t, fast_t, lib_t = [], [], []
-    ours = fast = lib = None
+    ours_t, learn_t, lib_t = [], [], []
+    ours = learned = lib = None
     for _ in range(repeats):
         t = time.perf_counter()
         ours = BoundarySVM(sigma=sigma, nu=nu, random_state=seed).fit(X, d)
@@ -89,8 +93,8 @@ def run(name: str, repeats: int, seed: int = 0) -> dict:
         lib = SVC(kernel="rbf", gamma=1.0 / sigma**2, C=nu, class_weight="balanced").fit(S, d)
         lib_t.append(time.perf_counter() - t)
         t = time.perf_counter()
-        fast = BoundarySVM(sigma=sigma, nu=nu, random_state=seed, max_points=FAST_POINTS).fit(X, d)
-        fast_t.append(time.perf_counter() - t)
+        learned = BoundarySVM(sigma=sigma, nu=nu, random_state=seed, **LEARN_KW).fit(X, d)
+        learn_t.append(time.perf_counter() - t)
     lib_t = np.array(lib_t)
     ratio = float(np.median(np.array(ours_t) / lib_t))
     return {
@@ -103,19 +107,53 @@ def run(name: str, repeats: int, seed: int = 0) -> dict:
         "ours_select_s": round(select_s, 3), "ours_n_support": int(len(ours.dual_coef_)),
         "libsvm_n_support": int(lib.n_support_.sum()), "ours_reduction": ours.reduction_,
         "ours_osqp_iterations": int(ours.status_.iterations),
-        # the same fit with a smaller working-set cap: faster, less accurate
-        "fast_max_points": FAST_POINTS, "fast_s": round(float(np.median(fast_t)), 4),
-        "fast_ratio": round(float(np.median(np.array(fast_t) / lib_t)), 2),
-        "fast_bacc": round(balanced_accuracy(dt, fast.predict(Xt)), 4),
+        # the same fit in the configuration learning uses
+        "learn_s": round(float(np.median(learn_t)), 4),
+        "learn_ratio": round(float(np.median(np.array(learn_t) / lib_t)), 2),
+        "learn_bacc": round(balanced_accuracy(dt, learned.predict(Xt)), 4),
         "repeats": repeats,
     }
+
+
+def run_grid(name: str, repeats: int, seed: int = 0):
+    """Ours and libsvm at every (sigma, nu) of the search grid: is any pair fast for OSQP?"""
+    from planshift.svm_select import NU_GRID, SIGMA_GRID
+    label, X, d, Xt, dt = load_dataset(name)
+    for sigma in SIGMA_GRID:
+        for nu in NU_GRID:
+            ours_t, lib_t = [], []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                ours = BoundarySVM(sigma=sigma, nu=nu, random_state=seed).fit(X, d)
+                ours_t.append(time.perf_counter() - t)
+                S = ours.scaler_.transform(X)
+                t = time.perf_counter()
+                lib = SVC(kernel="rbf", gamma=1.0 / sigma**2, C=nu, class_weight="balanced").fit(S, d)
+                lib_t.append(time.perf_counter() - t)
+            St = ours.scaler_.transform(Xt)
+            yield {
+                "dataset": label, "sigma": sigma, "nu": nu,
+                "ours_s": round(float(np.median(ours_t)), 4), "libsvm_s": round(float(np.median(lib_t)), 4),
+                "ratio": round(float(np.median(np.array(ours_t) / np.array(lib_t))), 2),
+                "ours_bacc": round(balanced_accuracy(dt, ours.predict(Xt)), 4),
+                "libsvm_bacc": round(balanced_accuracy(dt, lib.predict(St).astype(int)), 4),
+                "ours_osqp_iterations": int(ours.status_.iterations),
+                "certified": bool(ours.reduction_["certified"]),
+            }
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--datasets", default="paper,synthetic-1000,synthetic-3000,synthetic-10000")
+    ap.add_argument("--grid", action="store_true",
+                    help="instead: ours and libsvm at every (sigma, nu) of the search grid")
     args = ap.parse_args(argv)
+    if args.grid:
+        for name in args.datasets.split(","):
+            for row in run_grid(name.strip(), max(1, min(args.repeats, 3))):
+                print(json.dumps(row), flush=True)
+        return
     for name in args.datasets.split(","):
         reps = args.repeats if not name.endswith("10000") else max(1, min(args.repeats, 3))
         print(json.dumps(run(name.strip(), reps)), flush=True)
