@@ -200,8 +200,14 @@ def refine_working_set(margin: np.ndarray, d: np.ndarray, max_points: int,
     * *Candidates* -- margin < 1 + ``slack`` (the slack allows for F still
       moving) -- are kept with weight 1 if they fit into the budget; otherwise
       they are subsampled class-balanced (all of a class if it fits into half
-      the budget), uniformly within a class, and weighted by the inverse
-      inclusion probability (an unbiased estimate of their loss).
+      the budget).  Within a class, the ``near_fraction`` of its budget
+      closest to the zero set (smallest |d_k F(a_k)|) is kept with weight 1,
+      and the rest of the budget is a uniform sample of the other candidates,
+      weighted by the inverse inclusion probability (so the loss is still
+      estimated without bias).  Measured on the shell sets (bench/README.md):
+      at 400 points, uniform subsampling (``near_fraction=0``) lost 0.3-0.8
+      points of balanced accuracy against 1000-point sets; keeping the
+      nearest half is at or above libsvm.
     * *Anchors* -- ``anchor_fraction`` of the budget, drawn class-balanced from
       the other points, weighted by the number of points each stands for.
       While F stays right there they are inactive (w = 0) and change nothing;
@@ -256,9 +262,9 @@ def refine_working_set(margin: np.ndarray, d: np.ndarray, max_points: int,
         budget = _balanced_budget({c: len(v) for c, v in cand_by.items()}, cand_budget)
         for c, idx in cand_by.items():
             # The points nearest the zero set (smallest |d_k F(a_k)|) fix where
-            # F = 0 lies, which is all the boundary curves and via points use:
-            # they are kept exactly.  The rest of the class's budget is a
-            # uniform, inverse-probability-weighted sample of the others.
+            # F = 0 lies, and so how points are classified: they are kept
+            # exactly.  The rest of the class's budget is a uniform,
+            # inverse-probability-weighted sample of the others.
             n_near = min(len(idx), int(near_fraction * budget[c]))
             order = np.lexsort((key[idx], np.abs(margin[idx])))
             near, far = idx[order[:n_near]], idx[order[n_near:]]
