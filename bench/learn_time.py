@@ -28,9 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tasks import cache_path, parse_seeds, source_hash  # noqa: E402
 
-from planshift.babble import babble  # noqa: E402
-from planshift.demo import stdout_to_stderr  # noqa: E402
-from planshift.learn import learn  # noqa: E402
+from planshift.world.babble import babble  # noqa: E402
+from planshift.cli.demo import stdout_to_stderr  # noqa: E402
+from planshift.learning.protocol import learn  # noqa: E402
 
 TARGET_S = 20.0
 

@@ -37,7 +37,7 @@ TARGETS = [{"0": 1.3, "1": 0.6}, {"2": 0.5}]
 
 
 def start_states(n: int = 16) -> list[tuple[list[float], list[float]]]:
-    from planshift.world import World
+    from planshift.world.simulator import World
 
     world = World("paper")
     out = []

@@ -10,7 +10,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from planshift.babble import babble  # noqa: E402
+from planshift.world.babble import babble  # noqa: E402
 
 
 def main(steps: int = 3000, repeats: int = 3) -> None:

@@ -15,14 +15,14 @@ One JSON line per data set: dataset, n, ours_s, libsvm_s (medians), ratio
 (median over repeats of ours/libsvm of the same repeat), ours_bacc, libsvm_bacc,
 plus sigma, nu, support-vector counts, our working-set report, and the same
 three numbers (learn_s, learn_ratio, learn_bacc) for the configuration learning uses
-(``max_points=1000, near_fraction=0``; see :mod:`planshift.learn`).
+(``max_points=1000, near_fraction=0``; see :mod:`planshift.learning.protocol`).
 
 Data sets: ``paper`` = ``tests/data/paper_boundary_12.npz`` (keys X (n, 3):
 hand x, hand y, box q; d (n,) +1/-1) when it exists, split 70/30 stratified;
 otherwise ``paper-synthetic``, the stand-in of
-:func:`planshift.svm_synth.paper_like_boundary_data` (3,400 points: the paper's
+:func:`planshift.boundary.svm.synth.paper_like_boundary_data` (3,400 points: the paper's
 3000 + 200 + 200 steps); ``synthetic-1000/3000/10000`` =
-:func:`planshift.svm_synth.shell_data` (3-D, 10 % minority, noisy curved
+:func:`planshift.boundary.svm.synth.shell_data` (3-D, 10 % minority, noisy curved
 boundary), each with a 20,000-point test set from another seed.
 
 Usage::
@@ -46,12 +46,12 @@ if str(ROOT) not in sys.path:
 
 from sklearn.svm import SVC  # noqa: E402  (benchmark-only dependency)
 
-from planshift.svm import BoundarySVM  # noqa: E402
-from planshift.svm_select import balanced_accuracy, stratified_split  # noqa: E402
-from planshift.svm_synth import paper_like_boundary_data, shell_data  # noqa: E402
+from planshift.boundary.svm.estimator import BoundarySVM  # noqa: E402
+from planshift.boundary.svm.selection import balanced_accuracy, stratified_split  # noqa: E402
+from planshift.boundary.svm.synth import paper_like_boundary_data, shell_data  # noqa: E402
 
 PAPER_NPZ = ROOT / "tests" / "data" / "paper_boundary_12.npz"
-# The configuration learning uses (planshift.learn: 1000 points, uniform
+# The configuration learning uses (planshift.learning.protocol: 1000 points, uniform
 # subsampling), reported alongside the defaults as learn_*.
 LEARN_KW = {"max_points": 1000, "near_fraction": 0.0}
 
@@ -117,7 +117,7 @@ def run(name: str, repeats: int, seed: int = 0) -> dict:
 
 def run_grid(name: str, repeats: int, seed: int = 0):
     """Ours and libsvm at every (sigma, nu) of the search grid: is any pair fast for OSQP?"""
-    from planshift.svm_select import NU_GRID, SIGMA_GRID
+    from planshift.boundary.svm.selection import NU_GRID, SIGMA_GRID
     label, X, d, Xt, dt = load_dataset(name)
     for sigma in SIGMA_GRID:
         for nu in NU_GRID:

@@ -17,9 +17,9 @@ Task kinds (targets by index into y of the ``paper`` scene):
   (:class:`~planshift.errors.UnreachableTargetError`); nothing is executed.
 
 Columns: ``median_final_error`` and ``median_steps`` over the executed runs (not refused);
-``path_ratio`` = executed hand path length / :func:`planshift.oracle.oracle_path_length` (the
+``path_ratio`` = executed hand path length / :func:`planshift.world.oracle.oracle_path_length` (the
 shortest hand path an agent knowing the true geometry takes), median over the successful runs;
-``plan_ms_p50``/``p95`` = in-process :func:`planshift.planner.plan` latency at the start state, over
+``plan_ms_p50``/``p95`` = in-process :func:`planshift.planning.planner.plan` latency at the start state, over
 ``--plan-repeats`` repeated calls per run after one warm-up call (``plan_ms_cold_p50``: the first
 call on a model, which builds the CasADi solvers).
 
@@ -44,12 +44,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from planshift.control import rollout  # noqa: E402
-from planshift.demo import stdout_to_stderr  # noqa: E402
+from planshift.planning.controller import rollout  # noqa: E402
+from planshift.cli.demo import stdout_to_stderr  # noqa: E402
 from planshift.errors import PlanshiftError, UnreachableTargetError  # noqa: E402
-from planshift.oracle import forward, oracle_path_length  # noqa: E402
-from planshift.planner import plan  # noqa: E402
-from planshift.world import World  # noqa: E402
+from planshift.world.oracle import forward, oracle_path_length  # noqa: E402
+from planshift.planning.planner import plan  # noqa: E402
+from planshift.world.simulator import World  # noqa: E402
 
 KINDS = ["T1", "T2", "T3", "random-hand", "random-box", "random-disc", "unreachable"]
 FIXED = {"T1": {0: 1.3, 1: 0.6}, "T2": {2: 0.5}, "T3": {3: 1.9}}
@@ -86,8 +86,8 @@ def cache_path(seed: int, src: str | None = None) -> Path:
 def get_model(seed: int, *, fresh: bool = False):
     """The default-budget model of ``seed``: from the cache, or learned (and cached)."""
     from planshift.errors import ModelFormatError
-    from planshift.learn import learn
-    from planshift.model import Model
+    from planshift.learning.protocol import learn
+    from planshift.learning.model import Model
 
     path = cache_path(seed)
     if path.exists() and not fresh:

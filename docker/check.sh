@@ -125,7 +125,7 @@ log "/healthz ok; /readyz $(curl -fsS "$BASE_URL/readyz")"
 # the start state of the paper scene (reset with seed 0), from the library inside the image itself
 STATE=$("${PODMAN[@]}" exec "$NAME" python -c '
 import json
-from planshift.world import World
+from planshift.world.simulator import World
 o = World("paper").reset(seed=0)
 print(json.dumps({"observation": o.y.tolist(), "joints": o.theta.tolist()}))')
 

@@ -262,8 +262,8 @@ class Core:
         cached = self._models.get(row.id)
         if cached is not None and cached[0] == row.sha256:
             return cached[1]
-        from planshift.errors import ModelFormatError
-        from planshift.model import Model
+        from planshift import ModelFormatError
+        from planshift import Model
 
         assert row.sha256 is not None
         try:
@@ -296,7 +296,7 @@ class Core:
         row = self.ready_model_row(model_id)
         self.check_state(row, observation, joints, target)
         model = self.load_model(row)
-        from planshift.planner import plan as make_plan
+        from planshift import plan as make_plan
 
         with self._library_lock:
             plan = make_plan(model, observation=observation, joints=joints,
@@ -322,7 +322,7 @@ class Core:
 
     @staticmethod
     def _new_controller(model: Any, plan: Any) -> tuple[threading.Lock, Any]:
-        from planshift.control import Controller
+        from planshift import Controller
 
         return threading.Lock(), Controller(model, plan)
 
@@ -333,7 +333,7 @@ class Core:
         entry = self._controllers.get(plan_id)
         if entry is None:
             # after a restart or an eviction: rebuild the plan deterministically from its request
-            from planshift.planner import plan as make_plan
+            from planshift import plan as make_plan
 
             model = self.load_model(row)
             req = prow.request
@@ -360,7 +360,7 @@ class Core:
                                " PLANSHIFT_MAX_CONCURRENT_ROLLOUTS); retry later", slug="too-many-rollouts",
                                headers={"Retry-After": "1"})
         try:
-            from planshift.control import rollout
+            from planshift import rollout
 
             model = self.load_model(row)
             default = inspect.signature(rollout).parameters["max_steps"].default  # `planshift run`'s
@@ -376,7 +376,7 @@ class Core:
         key = (row.sha256, name)
         png = self._figures.get(key)
         if png is None:
-            from planshift.figures import boundaries_png
+            from planshift import boundaries_png
 
             model = self.load_model(row)
             with self._library_lock:

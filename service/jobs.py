@@ -180,7 +180,7 @@ def _worker_main(target: str, params_json: str, conn: multiprocessing.connection
 
 def _is_user_error(exc: BaseException) -> bool:
     try:
-        from planshift.errors import PlanshiftError
+        from planshift import PlanshiftError
     except ImportError:  # pragma: no cover
         return False
     return isinstance(exc, PlanshiftError)

@@ -192,13 +192,13 @@ async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
 
 async def _library_error(request: Request, exc: Exception) -> JSONResponse:
     """planshift's own exceptions: what the caller asked for cannot be done, in one sentence."""
-    from planshift import errors as pe
+    from planshift import InvalidInputError, SolverError, UnreachableTargetError
 
-    if isinstance(exc, pe.UnreachableTargetError):
+    if isinstance(exc, UnreachableTargetError):
         return problem_response(request, 422, _sentence(exc.reason), slug="unreachable-target", reason=exc.reason)
-    if isinstance(exc, pe.InvalidInputError):
+    if isinstance(exc, InvalidInputError):
         return problem_response(request, 422, _sentence(str(exc)), slug="invalid-input")
-    if isinstance(exc, pe.SolverError):
+    if isinstance(exc, SolverError):
         return problem_response(
             request, 422, _sentence(f"the solver did not converge for this request: {exc}"), slug="solver-failed",
             solver=exc.solver or None, solver_status=exc.status or None,
@@ -208,7 +208,7 @@ async def _library_error(request: Request, exc: Exception) -> JSONResponse:
 
 def install(app: FastAPI) -> None:
     """Register every problem handler on ``app``."""
-    from planshift.errors import PlanshiftError
+    from planshift import PlanshiftError
 
     app.add_exception_handler(PlanshiftError, _library_error)
     app.add_exception_handler(StarletteHTTPException, _http_exception)  # type: ignore[arg-type]

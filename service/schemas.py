@@ -13,8 +13,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_core import PydanticCustomError
 
-from planshift.errors import SceneError
-from planshift.scene import PRESETS, Scene, load_scene
+from planshift import SceneError
+from planshift import PRESETS, Scene, load_scene
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Index = Annotated[str, Field(pattern=r"^(0|[1-9][0-9]{0,2})$")]

@@ -12,8 +12,8 @@ from service.store import finite_json
 
 
 def learn_job(params: dict[str, Any], progress: Callable[[str, float], None]) -> tuple[bytes, dict[str, Any]]:
-    from planshift.learn import learn
-    from planshift.scene import load_scene
+    from planshift import learn
+    from planshift import load_scene
 
     scene = load_scene(params["scene"])
     budget = params.get("budget") or None

@@ -11,14 +11,14 @@ if ROOT not in sys.path:
 
 @pytest.fixture(scope="session")
 def paper():
-    from planshift.scene import load_scene
+    from planshift.world.scene import load_scene
 
     return load_scene("paper")
 
 
 def push_hand_along(world, scene, obs, direction, length, step=0.01):
     """Drive the hand in a straight line with the true IK (ground truth helper for tests)."""
-    from planshift.oracle import inverse
+    from planshift.world.oracle import inverse
 
     direction = np.asarray(direction, float) / np.linalg.norm(direction)
     start = obs.y_true[:2].copy()

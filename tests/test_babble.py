@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from planshift.babble import Log, babble
+from planshift.world.babble import Log, babble
 
 
 def test_babbling_moves_the_box_on_every_seed(paper):
@@ -26,7 +26,7 @@ def test_babble_is_deterministic_and_saves_without_pickle(tmp_path, paper):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "planshift.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "planshift", *args], capture_output=True, text=True, timeout=120)
 
 
 def test_cli_babble_json():

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from planshift.boundary import (
+from planshift.boundary.fit import (
     BoundaryCurve,
     BoundaryPoint,
     boundary_from_arrays,

@@ -160,7 +160,7 @@ def test_status_codes_map_to_exceptions(server, client):
 @pytest.mark.slow
 def test_client_end_to_end(server):
     """learn (and wait, with progress) -> plan -> step loop -> rollout -> refusals -> delete, all through the client."""
-    from planshift.world import World
+    from planshift.world.simulator import World
 
     events = []
     with pc.Client(server.url, api_key=API_KEY, timeout=60) as c:

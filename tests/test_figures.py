@@ -35,7 +35,7 @@ def assert_png(data: bytes, *, min_bytes: int = 15_000, min_px: int = 300) -> No
 
 @pytest.fixture(scope="module")
 def model():
-    from planshift.learn import learn
+    from planshift.learning.protocol import learn
 
     return learn("paper", seed=0, budget=SMALL)
 
@@ -49,7 +49,7 @@ def model_path(model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def task1(model):
-    from planshift.control import rollout
+    from planshift.planning.controller import rollout
 
     return rollout(model, target={0: 1.3, 1: 0.6}, seed=0)
 
@@ -89,7 +89,7 @@ def test_trajectory_png(model, task1):
 
 
 def test_trajectory_png_of_a_refused_task(model):
-    from planshift.demo import run_task
+    from planshift.cli.demo import run_task
     from planshift.figures import trajectory_png
 
     r = run_task(model, {3: 3.0}, seed=0)  # the disc at 3.0 is beyond its rail: always refused
@@ -117,7 +117,7 @@ def test_overview_png(model, task1):
 
 
 def test_run_demo_on_a_saved_model(model_path, tmp_path):
-    from planshift.demo import run_demo
+    from planshift.cli.demo import run_demo
 
     out = run_demo(out_dir=tmp_path / "out", seed=0, model=str(model_path))
     json.dumps(out, allow_nan=False)  # what the CLI prints must be strict JSON

@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from planshift.control import rollout
+from planshift.planning.controller import rollout
 from planshift.errors import InvalidInputError, ModelFormatError, UnreachableTargetError
-from planshift.learn import Budget, learn
-from planshift.model import Model
-from planshift.planner import plan
-from planshift.world import World
+from planshift.learning.protocol import Budget, learn
+from planshift.learning.model import Model
+from planshift.planning.planner import plan
+from planshift.world.simulator import World
 
 pytestmark = pytest.mark.slow
 
@@ -78,7 +78,7 @@ def test_damaged_model_files_are_refused(tmp_path, model):
 
 
 def test_wrong_version_is_refused(model):
-    from planshift import modelio
+    from planshift.learning import modelio
 
     tree = model.to_tree()
     data = modelio.dumps(tree)
@@ -135,7 +135,7 @@ def test_budget_validation():
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "planshift.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "planshift", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_cli_learn_inspect_plan_run(tmp_path):

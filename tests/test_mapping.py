@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
-from planshift.mapping import KinematicMap, MotionMappings, PushMap
-from planshift.modes import ModeDiscovery
+from planshift.mapping.mappings import KinematicMap, MotionMappings, PushMap
+from planshift.modes.discovery import ModeDiscovery
 
 BASE = np.array([0.0, 0.5])
 
@@ -200,7 +200,7 @@ def test_bad_input_is_refused():
 @pytest.fixture(scope="module")
 def paper_learned(paper):
     """Discovery + mappings from a 3000-step babbling log (permuted, σ = 1e-3), and held-out data."""
-    from planshift.babble import babble
+    from planshift.world.babble import babble
 
     scene = paper.with_overrides(permute=3, noise=0.001)
     md = ModeDiscovery().fit(babble(scene, 3000, 0))
@@ -219,7 +219,7 @@ def _reset_to(world, scene, log, t):
 
 
 def test_paper_hand_displacement_through_the_learned_inverse(paper_learned):
-    from planshift.world import World
+    from planshift.world.simulator import World
 
     scene, md, mm, fit_s, noisy, true = paper_learned
     assert fit_s < 1.0
@@ -244,7 +244,7 @@ def test_paper_hand_displacement_through_the_learned_inverse(paper_learned):
 
 
 def test_paper_box_displacement_through_the_box_to_hand_mapping(paper_learned):
-    from planshift.world import World
+    from planshift.world.simulator import World
 
     scene, md, mm, _, noisy, true = paper_learned
     hand, box = md.groups_[0], md.groups_[1]

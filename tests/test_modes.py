@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
-from planshift.modes import BoundaryData, ModeDiscovery, robust_noise_scale
+from planshift.modes.discovery import BoundaryData, ModeDiscovery, robust_noise_scale
 
 W, R, BAND = 0.1, 0.05, 0.15  # synthetic object half-width, hand radius, contact band |y|
 
@@ -280,7 +280,7 @@ def _truth_groups(log):
 
 
 def test_paper_scene_groups_on_seeds_0_to_9_permuted_with_noise(paper):
-    from planshift.babble import babble
+    from planshift.world.babble import babble
 
     found_object2 = 0
     for seed in range(10):
@@ -296,9 +296,9 @@ def test_paper_scene_groups_on_seeds_0_to_9_permuted_with_noise(paper):
 
 def test_paper_scene_object2_found_online_in_a_later_phase(paper):
     """Babbling never moves object 2; a later scripted push of the box into it does."""
-    from planshift.babble import babble
-    from planshift.oracle import inverse
-    from planshift.world import World
+    from planshift.world.babble import babble
+    from planshift.world.oracle import inverse
+    from planshift.world.simulator import World
 
     scene = paper.with_overrides(permute=4, noise=0.001)
     log = babble(scene, 1000, 0)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from planshift.errors import SceneError
-from planshift.oracle import forward, inverse, reachable_hand_samples
-from planshift.scene import PAPER_SCENE, load_scene, parse_scene
+from planshift.world.oracle import forward, inverse, reachable_hand_samples
+from planshift.world.scene import PAPER_SCENE, load_scene, parse_scene
 
 
 def test_paper_preset_matches_the_paper(paper):

@@ -11,7 +11,7 @@ import json
 import httpx
 import pytest
 
-from planshift.scene import PAPER_SCENE
+from planshift.world.scene import PAPER_SCENE
 from service.store import snapshot_of
 from service.testing import LiveServer
 

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from planshift.world import World
+from planshift.world.simulator import World
 from service.store import snapshot_of
 from service.testing import LiveServer, remember_learned
 

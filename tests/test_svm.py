@@ -21,11 +21,11 @@ from scipy.optimize import brentq
 
 from planshift.errors import (InvalidInputError, ModelFormatError, NotFittedError,
                               SolverError)
-from planshift.svm import BoundarySVM
-from planshift.svm_core import class_weights
-from planshift.svm_reduce import NEAR_FRACTION, refine_working_set
-from planshift.svm_select import balanced_accuracy, stratified_split
-from planshift.svm_synth import circle_data, paper_like_boundary_data, shell_data
+from planshift.boundary.svm.estimator import BoundarySVM
+from planshift.boundary.svm.core import class_weights
+from planshift.boundary.svm.working_set import NEAR_FRACTION, refine_working_set
+from planshift.boundary.svm.selection import balanced_accuracy, stratified_split
+from planshift.boundary.svm.synth import circle_data, paper_like_boundary_data, shell_data
 
 PAPER_NPZ = Path(__file__).resolve().parent / "data" / "paper_boundary_12.npz"
 

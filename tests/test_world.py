@@ -4,8 +4,8 @@ import pytest
 
 from conftest import push_hand_along
 from planshift.errors import InvalidInputError
-from planshift.oracle import inverse
-from planshift.world import World
+from planshift.world.oracle import inverse
+from planshift.world.simulator import World
 
 
 def _start(world, scene, hand, objects):

@@ -52,7 +52,7 @@ def public(row: ModelRow) -> ModelPublic:
 )
 def create_model(body: ModelCreate, core: CoreDep, response: Response) -> ModelCreated:
     """Start learning a model; returns at once with the job to poll (GET /v1/jobs/{job_id})."""
-    from planshift.scene import load_scene
+    from planshift import load_scene
 
     scene = load_scene(body.scene) if isinstance(body.scene, str) else body.scene
     scene_dict = scene.model_dump(mode="json")

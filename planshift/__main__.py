@@ -1,0 +1,4 @@
+"""``python -m planshift``."""
+from planshift.cli.main import main
+
+raise SystemExit(main())

@@ -1,0 +1,340 @@
+"""The Lagrangian-SVM dual QP of the mode-boundary SVM (paper III.9-III.10), solved by OSQP.
+
+Paper III-C applies Lagrangian SVM (Mangasarian & Musicant 2001).  With the
+Gaussian kernel K (III.7) the dual is
+
+    minimise   1/2 w^T Q w - e^T w      subject to   w >= 0,
+    Q = diag(1 / (nu c_k)) + D (K + b^2 e e^T) D,        D = diag(d),
+
+which is III.9 with III.10 (H = D[A  -e]) kernelised, A A^T -> K.  The e e^T
+term is the offset gamma of the separating surface folded into the kernel;
+``b`` (``bias_scale``) is 1 in the paper.  The primal behind it is
+
+    min  nu/2 sum_k c_k xi_k^2 + 1/2 (|u|^2 + gamma^2 / b^2)
+    s.t. d_k (u . phi(a_k) - gamma) + xi_k >= 1,
+
+i.e. a squared-hinge SVM whose offset is regularised too.  c_k are per-point
+weights: the class weight (for unbalanced modes) times the number of original
+points a kept point stands for (see :mod:`planshift.boundary.svm.working_set`).  The paper
+has c_k = 1.
+
+The classifier is F(x) = sum_k d_k w_k (K(x, a_k) + b^2), i.e. III.12 plus the
+offset -gamma = b^2 e^T D w that III.12 as printed leaves out.
+
+Only OSQP, through ``qpsolvers.solve_problem(..., solver="osqp")``, solves it.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from qpsolvers import Problem, solve_problem
+
+from planshift.errors import InvalidInputError, SolverError
+from planshift.boundary.svm.kernel import matvec
+
+_OSQP_DEFAULT_RHO = 0.1
+RHO_FACTOR = 0.3
+ADAPTIVE_RHO = True
+ADAPTIVE_RHO_INTERVAL = 50
+ADAPTIVE_RHO_TOLERANCE = 3.0
+# statuses whose iterate is still a usable provisional answer
+_PROVISIONAL_OK = ("solved inaccurate", "maximum iterations reached", "run time limit reached")
+_TRIU_CACHE: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _triu_pattern(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row indices, column indices and indptr of a dense upper triangle in CSC order."""
+    pat = _TRIU_CACHE.get(m)
+    if pat is None:
+        # tril_indices is sorted by (r, c) with r >= c; read as (col=r, row=c) it is
+        # the upper triangle sorted column by column, exactly CSC order.
+        col, row = np.tril_indices(m)
+        indptr = np.concatenate(([0], np.cumsum(np.arange(1, m + 1))))
+        pat = (row.astype(np.int64), col.astype(np.int64), indptr.astype(np.int64))
+        if m <= 4096:
+            _TRIU_CACHE.clear()  # keep one pattern: the working-set size rarely changes
+            _TRIU_CACHE[m] = pat
+    return pat
+
+
+def dense_triu_csc(Q: np.ndarray) -> sp.csc_matrix:
+    """Upper triangle of a dense symmetric matrix as CSC (what OSQP reads)."""
+    m = Q.shape[0]
+    row, col, indptr = _triu_pattern(m)
+    return sp.csc_matrix((Q[row, col], row, indptr), shape=(m, m))
+
+
+def admm_rho(Q: np.ndarray, diag_min: float, factor: float = 0.3, iters: int = 8) -> float:
+    """OSQP step size rho for this dual, from the spectrum of Q.
+
+    ADMM on a bound-constrained QP needs about sqrt(lambda_max / lambda_min)
+    iterations at the best rho, which lies near sqrt(lambda_max lambda_min).
+    Here lambda_min >= min 1/(nu c_k) (the diagonal of III.10; the kernel part
+    is PSD and nearly singular for a smooth kernel, so the bound is tight) and
+    lambda_max comes from a few power iterations.  ``factor`` was measured on
+    paper-like and shell data (bench/README.md): 0.15-0.45 of the geometric
+    mean was within a factor 2 of the best iteration count over rho in 0.003-3.
+
+    Examples
+    --------
+    >>> round(admm_rho(np.diag([1.0, 100.0]), 1.0), 3)
+    3.0
+    """
+    v = np.ones(Q.shape[0]) / np.sqrt(Q.shape[0])
+    lam = 1.0
+    for _ in range(iters):
+        u = matvec(Q, v)
+        lam = float(np.linalg.norm(u))
+        if lam == 0.0:
+            return 0.1
+        v = u / lam
+    return float(factor * np.sqrt(lam * diag_min))
+
+
+def lsvm_hessian(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float,
+                 bias_scale: float = 1.0) -> np.ndarray:
+    """Q = diag(1/(nu c)) + D (K + b^2 e e^T) D  (III.10, kernelised).
+
+    Parameters
+    ----------
+    K : (m, m) kernel matrix of the working set
+    d : (m,) labels, +1 (lower mode i) / -1 (mode j)
+    c : (m,) positive point weights
+    nu : float, > 0
+    bias_scale : float, b in the docstring of this module (paper: 1)
+
+    Returns
+    -------
+    (m, m) symmetric positive-definite array.
+
+    Examples
+    --------
+    >>> lsvm_hessian(np.eye(2), np.array([1.0, -1.0]), np.ones(2), 1.0)
+    array([[ 3., -1.],
+           [-1.,  3.]])
+    """
+    Q = K + bias_scale * bias_scale
+    Q *= d[:, None]
+    Q *= d[None, :]
+    Q[np.diag_indices_from(Q)] += 1.0 / (nu * c)
+    return Q
+
+
+@dataclass
+class LSVMSolution:
+    """Outcome of one dual solve, able to check itself.
+
+    Attributes
+    ----------
+    w : (m,) array
+        Dual variables, projected onto w >= 0.
+    status : str
+        OSQP's status string (e.g. ``"solved"``).
+    iterations : int
+        ADMM iterations, summed over the continuation passes.
+    polished : bool
+        Whether OSQP's polishing step succeeded (then w is exact up to round-off).
+    objective : float
+        1/2 w^T Q w - e^T w.
+    primal_residual : float
+        max(0, -min w) before projection.
+    dual_residual : float
+        ||min(g, 0)||_inf with g = Q w - e: a positive w_k must have g_k = 0.
+    complementarity : float
+        max_k |w_k max(g_k, 0)|.
+    natural_residual : float
+        ||min(w, g)||_inf, zero exactly at the optimum of a bound-constrained QP.
+        In units of the margin (the e in e^T w), so 1e-3 means margins are off by
+        at most a thousandth.
+    solve_time : float
+        Seconds spent in qpsolvers/OSQP.
+    passes : int
+        OSQP calls made (1, or more when the KKT check asked for a tighter rerun).
+
+    Examples
+    --------
+    >>> sol = solve_lsvm_dual(np.eye(2), np.array([1.0, -1.0]), np.ones(2), 1.0)
+    >>> sol.is_optimal(1e-6), sol.status
+    (True, 'solved')
+    """
+
+    w: np.ndarray = field(repr=False)
+    status: str = ""
+    iterations: int = 0
+    polished: bool = False
+    objective: float = 0.0
+    primal_residual: float = 0.0
+    dual_residual: float = 0.0
+    complementarity: float = 0.0
+    natural_residual: float = 0.0
+    solve_time: float = 0.0
+    passes: int = 1
+    extras: dict = field(default_factory=dict, repr=False)
+
+    def is_optimal(self, tol: float = 1e-3) -> bool:
+        """True when the KKT conditions of the dual QP hold within ``tol``."""
+        return (self.status == "solved" and self.primal_residual <= tol
+                and self.natural_residual <= tol)
+
+    def kkt(self) -> dict:
+        """The KKT residuals as a dict (for reports and JSON)."""
+        return {"primal": self.primal_residual, "dual": self.dual_residual,
+                "complementarity": self.complementarity, "natural": self.natural_residual}
+
+
+def _kkt(Q: np.ndarray, w_raw: np.ndarray) -> tuple[np.ndarray, dict]:
+    w = np.maximum(w_raw, 0.0)
+    g = matvec(Q, w) - 1.0
+    res = {
+        "primal_residual": float(max(0.0, -float(w_raw.min()))) if w_raw.size else 0.0,
+        "dual_residual": float(np.abs(np.minimum(g, 0.0)).max()) if w.size else 0.0,
+        "complementarity": float(np.abs(w * np.maximum(g, 0.0)).max()) if w.size else 0.0,
+        "natural_residual": float(np.abs(np.minimum(w, g)).max()) if w.size else 0.0,
+        "objective": float(0.5 * w @ (g - 1.0)),  # 1/2 wQw - ew = 1/2 w(g+1) - ew
+    }
+    return w, res
+
+
+def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
+                    bias_scale: float = 1.0, initvals: np.ndarray | None = None,
+                    eps: float = 1e-4, max_iter: int = 10000, polish: bool = True,
+                    kkt_tol: float | None = 1e-3, max_passes: int = 5,
+                    osqp_settings: dict | None = None, strict: bool = True) -> LSVMSolution:
+    """Solve the LSVM dual (III.9) with OSQP and check the answer.
+
+    OSQP's own stopping test is relative to the size of Q w, which for a
+    kernel matrix can be large; so after OSQP reports ``solved`` we also check
+    the natural KKT residual ||min(w, Qw - e)||_inf against ``kkt_tol`` and, if
+    it is too large, rerun OSQP warm-started with a tolerance ten times tighter
+    (at most ``max_passes`` calls in all).
+
+    Parameters
+    ----------
+    K : (m, m) kernel matrix
+    d : (m,) +1/-1 labels
+    c : (m,) positive point weights
+    nu : float, > 0
+    bias_scale : float
+    initvals : (m,) array or None
+        Warm start (e.g. the solution for a neighbouring nu).
+    eps : float
+        OSQP ``eps_abs`` = ``eps_rel`` of the first pass.
+    max_iter : int
+        OSQP iteration limit per pass.
+    polish : bool
+        Ask OSQP to polish (one extra factorisation on the guessed active set;
+        when it succeeds the solution is exact).
+    kkt_tol : float or None
+        Required natural residual; None accepts OSQP's "solved" as it is (used
+        for provisional solves whose answer is never returned to the user).
+    max_passes : int
+    osqp_settings : dict or None
+        Extra OSQP settings (override the defaults above).
+    strict : bool
+        False accepts "solved inaccurate" and "maximum iterations reached" (the
+        iterate is returned with its residuals): only for provisional solves
+        whose answer never reaches the user.
+
+    Returns
+    -------
+    LSVMSolution
+
+    Raises
+    ------
+    InvalidInputError
+        nu or weights not positive and finite.
+    SolverError
+        OSQP did not report ``solved`` (status attached, e.g. ``"maximum
+        iterations reached"``), returned non-finite numbers, or the KKT check
+        still failed after ``max_passes`` calls.  Never returns None.
+
+    Examples
+    --------
+    >>> K = np.eye(3); d = np.array([1.0, 1.0, -1.0])
+    >>> sol = solve_lsvm_dual(K, d, np.ones(3), 10.0)
+    >>> bool(np.all(sol.w >= 0))
+    True
+    """
+    if not (np.isfinite(nu) and nu > 0):
+        raise InvalidInputError(f"nu must be positive and finite, got {nu!r}")
+    if not (np.all(np.isfinite(c)) and np.all(c > 0)):
+        raise InvalidInputError("point weights must be positive and finite")
+    m = K.shape[0]
+    Q = lsvm_hessian(K, d, c, nu, bias_scale)
+    settings = {
+        "eps_abs": eps, "eps_rel": eps, "max_iter": int(max_iter),
+        "polishing": bool(polish),
+        # Measured on these duals (bench/README.md): Ruiz equilibration did not
+        # reduce the ADMM iterations; a start rho from the spectrum (admm_rho)
+        # matters most, and letting OSQP adapt it rarely (every 50 iterations,
+        # only if off by 3x: each change refactorises the dense KKT matrix)
+        # rescues the cases where the estimate is poor.
+        "scaling": 0, "adaptive_rho": ADAPTIVE_RHO,
+        "adaptive_rho_interval": ADAPTIVE_RHO_INTERVAL, "adaptive_rho_tolerance": ADAPTIVE_RHO_TOLERANCE,
+    }
+    if osqp_settings:
+        settings.update(osqp_settings)
+    if "rho" in settings:
+        alpha = 1.0
+    else:
+        # OSQP's Python interface factorises once with its default rho and again
+        # if rho is passed.  Scaling the objective by alpha leaves the minimiser
+        # unchanged and is the same ADMM as rho / alpha on the original, so we
+        # scale instead of passing rho: one factorisation saved per solve.
+        alpha = _OSQP_DEFAULT_RHO / admm_rho(Q, float(np.min(1.0 / (nu * c))), RHO_FACTOR)
+        settings["eps_abs"] = settings["eps_abs"] * alpha  # dual residual scales by alpha
+    problem = Problem(dense_triu_csc(alpha * Q), np.full(m, -alpha), lb=np.zeros(m))
+    x0 = None if initvals is None else np.maximum(np.asarray(initvals, float), 0.0)
+    total_iter, total_time, passes = 0, 0.0, 0
+    while True:
+        passes += 1
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            # qpsolvers warns on failure (we raise instead), and OSQP prints a
+            # note about polishing even with verbose off: keep stdout clean for
+            # the CLI and the service.
+            warnings.simplefilter("ignore")
+            try:
+                sol = solve_problem(problem, solver="osqp", initvals=x0, **settings)
+            except ValueError as exc:  # OSQP setup error, e.g. non-convexity
+                raise SolverError(f"OSQP could not set up the boundary SVM dual: {exc}",
+                                  solver="osqp", status="setup failed") from exc
+        info = sol.extras["info"]
+        status = str(info.status)
+        total_iter += int(info.iter)
+        total_time += float((sol.build_time or 0.0) + (sol.solve_time or 0.0))
+        if not sol.found and not (not strict and status in _PROVISIONAL_OK and sol.x is not None):
+            raise SolverError(
+                f"OSQP did not solve the boundary SVM dual (III.9) on {m} points: status "
+                f"{status!r} after {info.iter} iterations (max_iter={settings['max_iter']}, "
+                f"eps_rel={settings['eps_rel']:g})", solver="osqp", status=status)
+        x = np.asarray(sol.x, dtype=float)
+        if x.shape != (m,) or not np.all(np.isfinite(x)):
+            raise SolverError("OSQP returned a non-finite solution for the boundary SVM dual",
+                              solver="osqp", status=status)
+        w, res = _kkt(Q, x)
+        polished = int(getattr(info, "status_polish", 0)) == 1
+        if kkt_tol is None or (res["natural_residual"] <= kkt_tol
+                               and res["primal_residual"] <= kkt_tol):
+            break
+        if passes >= max_passes:
+            if not strict:
+                break  # provisional: the best iterate is good enough to rank points
+            raise SolverError(
+                f"OSQP reported {status!r} but the boundary SVM dual's KKT residual "
+                f"{res['natural_residual']:.3g} exceeds {kkt_tol:g} after {passes} passes",
+                solver="osqp", status=status)
+        # Continue from where ADMM stopped with a tighter tolerance.
+        x0 = w
+        settings["eps_abs"] *= 0.1
+        settings["eps_rel"] *= 0.1
+    return LSVMSolution(
+        w=w, status=status, iterations=total_iter, polished=polished,
+        objective=res["objective"], primal_residual=res["primal_residual"],
+        dual_residual=res["dual_residual"], complementarity=res["complementarity"],
+        natural_residual=res["natural_residual"], solve_time=total_time, passes=passes,
+        extras={"osqp_settings": dict(settings), "objective_scale": alpha})

@@ -1,0 +1,4 @@
+"""``python -m planshift.cli``."""
+from planshift.cli.main import main
+
+raise SystemExit(main())

@@ -1,0 +1,168 @@
+"""The ``planshift`` command line: one entry point, one subcommand per job.
+
+Every command prints JSON on stdout (progress goes to stderr).  Bad input —
+a scene that does not validate, a missing file, a malformed target — exits
+with status 2 and one sentence on stderr, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from typing import Callable
+
+from planshift.errors import PlanshiftError
+
+_COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse prints usage + exits 2; keep it to one sentence
+        sys.stderr.write(f"planshift: {message}\n")
+        raise SystemExit(2)
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not finite")
+    return v
+
+
+def _noise(text: str) -> float:
+    v = _finite_float(text)
+    if not 0 <= v <= 1:
+        raise argparse.ArgumentTypeError("noise sigma must be in [0, 1]")
+    return v
+
+
+def add_world_options(p: argparse.ArgumentParser) -> None:
+    """The options of every command that builds a world (issue 2)."""
+    p.add_argument("--scene", default="paper", help="preset name or scene JSON file (default: paper)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice")
+    p.add_argument("--permute", type=int, default=None, metavar="K",
+                   help="shuffle the observation order with a permutation drawn with seed K")
+    p.add_argument("--noise", type=_noise, default=None, metavar="SIGMA", help="Gaussian observation noise")
+
+
+def scene_from_args(args: argparse.Namespace):
+    from planshift.world.scene import load_scene
+
+    scene = load_scene(args.scene)
+    if args.permute is not None or args.noise is not None:
+        scene = scene.with_overrides(permute=args.permute, noise=args.noise)
+    return scene
+
+
+class native_stdout_to_stderr:
+    """Route file descriptor 1 to stderr while solvers run: OSQP's C code prints
+    ("Polishing not needed ...") straight to fd 1, which would corrupt the JSON on stdout."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+        emit.fd = self._saved
+        return self
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        emit.fd = None
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        return False
+
+
+def emit(obj) -> None:
+    text = json.dumps(obj, indent=None, allow_nan=False) + "\n"
+    saved = getattr(emit, "fd", None)
+    if saved is not None:  # fd 1 is routed to stderr: write the result to the real stdout
+        os.write(saved, text.encode())
+    else:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+
+
+# -- scene -----------------------------------------------------------------------------
+def _cmd_scene_show(args: argparse.Namespace) -> int:
+    from planshift.world.scene import load_scene
+
+    emit(load_scene(args.spec).model_dump())
+    return 0
+
+
+# -- babble ---------------------------------------------------------------------------
+def _cmd_babble(args: argparse.Namespace) -> int:
+    from planshift.world.babble import babble
+
+    if args.steps < 1:
+        raise PlanshiftError("--steps must be a positive integer")
+    log = babble(scene_from_args(args), steps=args.steps, seed=args.seed)
+    if args.out:
+        log.save(args.out)
+    emit(log.summary())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="planshift", description="Planning-space shift learning: learn modes, plan through them.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    scene = sub.add_parser("scene", help="scenes")
+    scene_sub = scene.add_subparsers(dest="scene_command", required=True, parser_class=_Parser)
+    show = scene_sub.add_parser("show", help="print a validated scene as JSON")
+    show.add_argument("spec", help="preset name (paper) or a scene JSON file")
+    show.set_defaults(func=_cmd_scene_show)
+
+    b = sub.add_parser("babble", help="babble in the world and print a JSON summary")
+    add_world_options(b)
+    b.add_argument("--steps", type=int, default=3000)
+    b.add_argument("--out", default=None, help="write the log as .npz")
+    b.set_defaults(func=_cmd_babble)
+
+    for register in _extensions():
+        register(sub)
+    return parser
+
+
+def _extensions():
+    """Subcommands defined next to the code they drive (learn, plan, run, demo, serve)."""
+    import importlib
+    import importlib.util
+
+    out = []
+    for name in ("planshift.cli.learn", "planshift.cli.plan", "planshift.cli.serve"):
+        if importlib.util.find_spec(name) is not None:  # a real import error must surface
+            out.append(importlib.import_module(name).register)
+    return out
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        with native_stdout_to_stderr() if getattr(args, "quiet_native", True) else _null():
+            return int(args.func(args) or 0)
+    except PlanshiftError as exc:
+        sys.stderr.write(f"planshift: {exc}\n")
+        return 2
+    except (OSError, ValueError) as exc:
+        sys.stderr.write(f"planshift: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("planshift: interrupted\n")
+        return 130
+

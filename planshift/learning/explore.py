@@ -1,0 +1,202 @@
+"""Exploration of the modes above the hand's (paper III-F; IV steps 3 and 5).
+
+Each episode the explorer makes a transition into the mode it explores and
+then moves randomly inside it with mode keeping (Algorithm I):
+
+* *approach* — pick a point z_ij(s) on a random component of the boundary
+  curve of the current bin (away from the curve's ends, where contact is
+  fragile), go first to a point just outside it along the outward normal
+  (∇F points to the lower mode), then onto it;
+* *push* — a random displacement of the tip group with a persistent direction
+  (the direction the contact can push, found from the mapping and the
+  normal), mapped down the chain with III.11 and kept in the mode.
+
+When the mode is lost (contact slipped, the arm reached its limit) the
+explorer approaches again.  In step 5 (``deepest=True``) it also pushes
+through the boundary above into the next mode, and explores there.
+Every observation goes to the online mode discovery, so a group first moved
+here (usually the disc) is found here.  Returns the mode-keeping statistics.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from planshift.planning.approach import object_disc, route
+from planshift.errors import PlanshiftError
+from planshift.mapping.chain import ChainMotion
+
+STAGING = 0.05  # distance of the staging point outside the via point, along the normal
+# Exploration moves faster than the controller's β: 200 steps must carry the box
+# from its start to the disc (≈0.5) and push the disc on (the paper's budget).
+APPROACH_STEP = 0.035
+PUSH_STEP = 0.025
+LATERAL = 0.06  # sideways jitter of an exploratory contact along the face
+
+
+class Explorer:
+    def __init__(self, world, model, discovery, rng: np.random.Generator) -> None:
+        self.world, self.model, self.disc, self.rng = world, model, discovery, rng
+        self.motion = ChainMotion(model)
+
+    def run(self, steps: int, *, deepest: bool) -> dict:
+        scene = self.world.scene
+        kept = attempted = 0
+        t = 0
+        self._episode = 0
+        self._flips = 0
+        while t < steps:
+            obs = self._reset()
+            self._episode += 1
+            self.disc.observe(obs.y, theta=obs.theta, new_episode=True)
+            plan = None
+            for _ in range(min(scene.episode_length - 1, steps - t)):
+                if plan is None:
+                    plan = self._choose(obs.y, deepest)
+                if plan is None:
+                    dtheta = self.rng.normal(0, 0.3 * scene.max_joint_step, scene.arm.n_joints)
+                    intended = None
+                else:
+                    dtheta, intended = self._act(plan, obs)
+                prev = obs
+                obs = self.world.step(np.clip(dtheta, -scene.max_joint_step, scene.max_joint_step))
+                mode = self.disc.observe(obs.y, theta=obs.theta)
+                t += 1
+                if plan is not None and intended is not None:
+                    attempted += 1
+                    kept += int(mode in intended)
+                if plan is not None:
+                    plan = self._update(plan, prev, obs, mode)
+        return {"steps": attempted, "kept": kept, "fraction": round(kept / attempted, 4) if attempted else None}
+
+    # -- episode start -------------------------------------------------------------------
+    def _reset(self):
+        s = self.world.scene
+        lo = np.array([lim[0] for lim in s.arm.joint_limits])
+        hi = np.array([lim[1] for lim in s.arm.joint_limits])
+        p = np.array(s.arm.initial_postures[self.rng.integers(len(s.arm.initial_postures))], float)
+        p = np.clip(p + self.rng.normal(0.0, 0.1, p.shape), lo, hi)
+        qs = [o.initial if isinstance(o.initial, float) else float(self.rng.uniform(*o.initial)) for o in s.objects]
+        return self.world.reset(options={"posture": p, "objects": qs})
+
+    # -- what to do ------------------------------------------------------------------------
+    def _choose(self, y, deepest: bool):
+        """A boundary point of the first link (hand → first object) to approach."""
+        m = self.model
+        firsts = [h for h in m.pushed_by(0) if m.boundary_between(0, h) is not None and h in m.maps]
+        if not firsts:
+            return None
+        h = firsts[self.rng.integers(len(firsts))]
+        b = m.boundary_between(0, h)
+        try:
+            lab, parts = b.parts_near(y[b.pushed_cols])
+        except PlanshiftError:
+            return None
+        # aim where pushes were observed (every contact, moved to the object's position);
+        # the push direction and the outward normal come from the observed push
+        seen = b.contacts_now(y[b.pushed_cols], m.maps[h])
+        if not len(seen):
+            return None
+        signs = np.sign(b.contact_dv[:, 0])
+        u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
+        straight = np.array([abs(float(ui @ -b.push_normal(m.maps[h], dv))) for ui, dv in zip(u, b.contact_dv)])
+        # Coverage by design: step 3 alternates the push direction from episode to episode
+        # (both faces, so the reach region extends both ways) and flips it when a push
+        # started moving a further object; step 5 pushes toward where the next object was
+        # seen to start moving, so the deeper mode is explored as far as the arm reaches.
+        toward = self._toward_next(h, y) if deepest else 0.0
+        want = toward or (1.0 if (self._episode + self._flips) % 2 == 0 else -1.0)
+        idx = np.flatnonzero((signs == want) & (straight > 0.9))
+        if not len(idx):
+            idx = np.flatnonzero(signs == want)
+        if not len(idx):
+            idx = np.arange(len(seen))
+        i = int(idx[self.rng.integers(len(idx))])
+        p, sign = seen[i], float(signs[i]) or 1.0
+        n = b.push_normal(m.maps[h], np.array([sign]))
+        if len(p) == 2:  # try new contacts beside the known ones: heights become diverse
+            p = p + self.rng.uniform(-LATERAL, LATERAL) * np.array([-n[1], n[0]])
+        hand = y[m.groups[0]]
+        ways = route(m, hand, p + STAGING * n, object_disc(m, b, y))
+        return {"tip": h, "stage": "pre", "point": p, "normal": n, "boundary": b, "sign": sign,
+                "deepest": deepest, "lost": 0, "stall": 0, "ways": ways, "best": np.inf, "since": 0}
+
+    def _act(self, plan, obs):
+        m, st = self.model, self.model.settings
+        y, th = obs.y, obs.theta
+        hand = y[m.groups[0]]
+        if plan["stage"] == "pre":
+            d = plan["ways"][0] - hand
+            dist = float(np.linalg.norm(d))
+            # the route keeps clear of the object; keeping here only fights it at corners
+            r = self.motion.step(y, th, 0, d / max(dist, 1e-9) * min(APPROACH_STEP, dist), keep=False)
+            return r.dtheta, None
+        if plan["stage"] == "touch":
+            # the learned F = 0 lies near, not on, the contact: keep moving into the face
+            # (−∇F, toward the upper mode) until the object moves
+            r = self.motion.step(y, th, 0, -0.5 * st.hand_step * plan["normal"], allow_touch=frozenset({plan["tip"]}))
+            return r.dtheta, None
+        tip = plan["tip"]
+        if plan.get("anchor") is None:
+            plan["anchor"] = {m.pusher_of(tip): (hand.copy(), y[m.groups[tip]].copy())}
+        mag = PUSH_STEP * self.rng.uniform(0.7, 1.0)
+        dy = plan["sign"] * mag * np.ones(len(m.groups[tip]))
+        allow = frozenset(m.pushed_by(tip)) if plan["deepest"] else frozenset()
+        r = self.motion.step(y, th, tip, dy, allow_touch=allow, anchors=plan["anchor"])
+        return r.dtheta, (m.tip_mode(tip), *[m.tip_mode(h) for h in allow])
+
+    def _toward_next(self, h, y) -> float:
+        """+1/−1: the direction of group h toward where a group it pushes was seen to start moving."""
+        m = self.model
+        for nxt in m.pushed_by(h):
+            mode = m.tip_mode(nxt)
+            if mode is None:
+                continue
+            seen = self.disc.mode_data(mode)["y"]
+            if len(seen):
+                d = float(np.median(seen[:, m.groups[h]][:, 0]) - y[m.groups[h]][0])
+                return 1.0 if d >= 0 else -1.0
+        return 0.0
+
+    def _update(self, plan, prev, obs, mode):
+        m = self.model
+        hand = obs.y[m.groups[0]]
+        if plan["stage"] == "pre":
+            dist = float(np.linalg.norm(hand - plan["ways"][0]))
+            if dist < 0.01:
+                plan["ways"] = plan["ways"][1:]
+                plan["best"], plan["since"] = np.inf, 0
+                if not plan["ways"]:
+                    plan["stage"] = "touch"
+                return plan
+            # no progress for a while (blocked, or keeping fights the goal): choose anew
+            if dist < plan["best"] - 0.005:
+                plan["best"], plan["since"] = dist, 0
+            else:
+                plan["since"] += 1
+            return None if plan["since"] > 8 or mode not in (None, m.tip_mode(0)) else plan
+        tip_mode = m.tip_mode(plan["tip"])
+        if plan["stage"] == "touch":
+            if mode == tip_mode:
+                plan["stage"] = "push"
+            plan["travel"] = plan.get("travel", 0.0) + float(np.linalg.norm(hand - prev.y[m.groups[0]]))
+            return None if plan["travel"] > 0.12 or plan["stall"] > 5 else plan
+        # pushing: deeper mode reached → explore there; mode lost for a while → approach again
+        deeper = [h for h in m.pushed_by(plan["tip"]) if m.tip_mode(h) is not None and mode == m.tip_mode(h)]
+        if not plan["deepest"] and mode is not None and mode != tip_mode and \
+                set(m.mode_groups(tip_mode)) < set(self.disc.mode_groups_[mode]):
+            # step 3 keeps mode 2: a push that started moving a further object (found
+            # online, so not yet in the model's boundaries) is ended and turned around
+            self._flips += 1
+            return None
+        if deeper and plan["deepest"]:
+            # the deeper mode is explored by driving the same chain on: the box carries
+            # the disc, so the poorly-known disc → box mapping is not needed yet
+            plan["lost"] = 0
+            return plan
+        if mode != tip_mode and not (mode is not None and mode in [m.tip_mode(h) for h in m.pushed_by(plan["tip"])]):
+            plan["lost"] += 1
+            if plan["lost"] >= 3:
+                return None
+        else:
+            plan["lost"] = 0
+        return plan

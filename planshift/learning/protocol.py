@@ -1,0 +1,203 @@
+"""The learning protocol of paper Section IV, as one call.
+
+1. babble (default 3000 steps) and discover groups and modes from the log;
+2. fit θ → hand and the group mappings, the SVM of every boundary found, and its curves;
+3. explore mode 2 (default 200 steps) with mode keeping — where the disc is usually first moved;
+4. refit mappings and boundaries (boundary 2–3 is a point);
+5. explore modes 2 and 3 (default 200 steps), then fill the reach database.
+
+Mode discovery runs online through every phase, so a group first moved in
+any phase is taken in then.  ``progress(stage, fraction)`` reports progress.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from planshift.world.babble import babble
+from planshift.errors import InvalidInputError, PlanshiftError
+from planshift.learning.explore import Explorer
+from planshift.boundary.learned import Boundary
+from planshift.mapping.adapters import GroupMap, Kinematics
+from planshift.learning.model import Model, Settings
+from planshift.modes.discovery import ModeDiscovery
+from planshift.learning.reach import ReachDatabase, TransitionTracker
+from planshift.world.scene import Scene, load_scene
+from planshift.boundary.svm.estimator import BoundarySVM
+from planshift.world.simulator import World
+
+MAX_STEPS = 100_000
+# Working-set cap of the boundary SVMs fitted during learning (see _fit).
+LEARN_MAX_POINTS = 1000
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Steps per phase (the paper: 3000 + 200 + 200)."""
+
+    babble_steps: int = 3000
+    explore2_steps: int = 200
+    explore3_steps: int = 200
+
+    @classmethod
+    def parse(cls, b: "Budget | dict | None") -> "Budget":
+        if b is None:
+            return cls()
+        if isinstance(b, Budget):
+            return b
+        if not isinstance(b, dict):
+            raise InvalidInputError("budget must be an object")
+        unknown = set(b) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise InvalidInputError(f"unknown budget field(s): {', '.join(sorted(unknown))}")
+        out = cls(**b)
+        for name in cls.__dataclass_fields__:
+            v = getattr(out, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= MAX_STEPS:
+                raise InvalidInputError(f"budget.{name} must be an integer in [0, {MAX_STEPS}]")
+        if out.babble_steps < 100:
+            raise InvalidInputError("budget.babble_steps must be at least 100")
+        return out
+
+
+def learn(scene: "Scene | dict | str" = "paper", *, seed: int = 0, budget=None,
+          progress: Callable[[str, float], None] | None = None, settings: Settings | None = None) -> Model:
+    """Run the Section IV protocol and return the learned model.
+
+    Raises
+    ------
+    InvalidInputError : a bad budget or seed.
+    SceneError : a bad scene.
+    PlanshiftError : learning found nothing to learn from (e.g. the hand never moved).
+    """
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise InvalidInputError("seed must be a non-negative integer")
+    scene = load_scene(scene)
+    budget = Budget.parse(budget)
+    settings = settings or Settings()
+    report = progress or (lambda stage, fraction: None)
+    total = budget.babble_steps + budget.explore2_steps + budget.explore3_steps
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    world = World(scene)
+
+    # 1. babbling
+    t0 = time.perf_counter()
+    report("babble", 0.0)
+    log = babble(scene, budget.babble_steps, int(rng.integers(2**31)), world=world)
+    disc = ModeDiscovery().fit(log)
+    timings["babble_s"] = time.perf_counter() - t0
+    if not disc.groups_:
+        raise PlanshiftError("babbling found no moving variable: nothing to learn")
+
+    # 2. mappings, boundaries, curves
+    t0 = time.perf_counter()
+    report("fit", budget.babble_steps / total * 0.9)
+    model = _fit(scene, seed, settings, disc, None)
+    timings["fit1_s"] = time.perf_counter() - t0
+
+    # 3. explore mode 2 with mode keeping
+    t0 = time.perf_counter()
+    report("explore2", budget.babble_steps / total)
+    ex = Explorer(world, model, disc, rng)
+    keep2 = ex.run(budget.explore2_steps, deepest=False)
+    timings["explore2_s"] = time.perf_counter() - t0
+
+    # 4. refit with the new data (boundary 2–3 appears if the disc moved)
+    t0 = time.perf_counter()
+    report("fit", (budget.babble_steps + budget.explore2_steps) / total)
+    model = _fit(scene, seed, settings, disc, model)
+    timings["fit2_s"] = time.perf_counter() - t0
+
+    # 5. explore modes 2 and 3, then the reach database
+    t0 = time.perf_counter()
+    report("explore3", (budget.babble_steps + budget.explore2_steps) / total)
+    ex = Explorer(world, model, disc, rng)
+    keep3 = ex.run(budget.explore3_steps, deepest=True)
+    model = _fit(scene, seed, settings, disc, model, refit_boundaries="new")
+    model.reach = _reach(model)
+    timings["explore3_s"] = time.perf_counter() - t0
+
+    timings["total_s"] = time.perf_counter() - t_start
+    model.timings = {k: round(v, 3) for k, v in timings.items()}
+    model.stats = {"mode_keeping": {"explore2": keep2, "explore3": keep3},
+                   "steps": {"babble": budget.babble_steps, "explore2": budget.explore2_steps,
+                             "explore3": budget.explore3_steps}}
+    report("done", 1.0)
+    return model
+
+
+def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refit_boundaries: "bool | str" = True) -> Model:
+    """Mappings and boundaries from everything the discovery has stored."""
+    groups = disc.groups_
+    hand = groups[0]
+    data = disc.all_data()
+    ok = np.all(np.isfinite(data["theta"]), axis=1)  # the hand is a function of θ in every mode
+    kin = Kinematics().fit(data["theta"][ok], data["y"][ok][:, hand])
+    maps: dict[int, GroupMap] = {}
+    for h in range(1, len(groups)):
+        p = disc.pushers_[h]
+        mode = disc.tip_mode(h)
+        if p is None or p < 0 or mode is None:
+            continue
+        md = disc.mode_data(mode)
+        if len(md["y"]) < 5:
+            continue
+        maps[h] = GroupMap().fit_steps(md["y_prev"][:, groups[p]], md["y"][:, groups[p]],
+                                       md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
+    boundaries = dict(prev.boundaries) if prev is not None else {}
+    if refit_boundaries:
+        for (lo, up), bd in disc.B_.items():
+            if bd.n_upper < 5 or bd.n_lower < 5 or bd.pushed not in maps:
+                continue
+            if refit_boundaries == "new" and (bd.pusher, bd.pushed) in boundaries:
+                continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
+            # The planner and mode keeping use F's shape near the contacts, which
+            # held-out accuracy does not measure: with the SVM's faster defaults
+            # (400 points, nearest-first subsampling) random disc targets
+            # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
+            # (bench/README.md), so learning keeps the validated working sets.
+            svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS,
+                              near_fraction=0.0).fit(bd.x, bd.d)
+            F = svm.decision_function(bd.x)
+            nl = len(groups[bd.pusher])
+            b = Boundary(lower=lo, upper=up, pusher=bd.pusher, pushed=bd.pushed,
+                         pusher_cols=list(bd.columns[:nl]), pushed_cols=list(bd.columns[nl:]), svm=svm,
+                         f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
+            md = disc.mode_data(up)
+            b.set_contacts(md["y_prev"], md["y"])
+            b.fit_curves(bd.x, bd.d, n_nodes=settings.n_nodes)
+            boundaries[(bd.pusher, bd.pushed)] = b
+    return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps,
+                 boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}))
+
+
+def _reach(model: Model) -> ReachDatabase:
+    """Replay every stored step through the transition tracker (III.26–III.29)."""
+    disc = model.discovery
+    db = ReachDatabase(radius={g: model.settings.reach_radius for g in range(len(model.groups))})
+    modes = range(len(disc.modes_))
+    sizes = {m: model.mode_size(m) for m in modes}
+
+    def label(i, j, y):
+        tip = model.tip_of_mode(j)
+        b = model.boundary_between(model.pusher_of(tip), tip)
+        if b is None:
+            return ("c0:0", "0")
+        return b.label_of(y, s_step=model.settings.s_step)
+
+    tracker = TransitionTracker(db, tip_group={m: model.tip_of_mode(m) for m in modes},
+                                group_values=lambda g, y: y[model.groups[g]], sizes=sizes,
+                                label_transition=label, base_mode=model.tip_mode(0))
+    data = disc.all_data()
+    ep_prev = None
+    for y, mode, ep in zip(data["y"], data["mode"], data["episode"]):
+        if ep != ep_prev:
+            tracker.reset()
+            ep_prev = ep
+        tracker.observe(None if mode < 0 else int(mode), y)
+    return db

@@ -1,0 +1,265 @@
+"""Planning through modes (paper III-G, Algorithm II steps 1–3; DESIGN points 9, 10).
+
+1. The target's indices must be exactly one discovered group; its *target
+   mode* i* is the mode in which that group moves at the tip of the chain.
+2. τ† is the transition sequence of T that reaches i* (the chain of modes
+   from the hand's up to i*).
+3. g†: the bins g^y are those of the objects' current positions (ℓ_y0 of
+   Alg. II step 3); among the boundary parameters g^s, those whose reachable
+   region R_τ†(g) (III.30) holds the target.  Where no cell with exactly
+   those bins holds it, neighbouring bins are accepted (the reach of a push
+   hardly depends on where in a 0.1 bin the object started; ours, labelled
+   ``reach_relaxed`` in the plan).
+4. Via points: for every transition, the discrete boundary parameter is
+   refined by a CasADi/IPOPT NLP — the shortest motion in the planning space
+   to a point on F = 0, near the curve z(s) within the chosen cell of s.
+
+A target that cannot be reached is refused with a one-sentence reason, before
+any motion: :class:`planshift.errors.UnreachableTargetError`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from planshift.planning.approach import contact_quality
+from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
+from planshift.learning.reach import bin_label
+from planshift.validation import finite_vector
+
+
+@dataclass
+class Plan:
+    """A plan: the mode sequence, the transition identification g†, the via points, the predicted motion."""
+
+    target: dict[int, float]
+    group: int
+    target_mode: int
+    tau: tuple[int, ...]
+    g: tuple
+    mode_sequence: list[list[int]]
+    via_points: list[dict]
+    predicted: list[dict]
+    reach_relaxed: bool = False
+    reach_distance: float = 0.0
+    timings_ms: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "feasible": True,
+            "target": {str(k): v for k, v in self.target.items()},
+            "group": self.group,
+            "target_mode": self.target_mode,
+            "transition_sequence": list(self.tau),
+            "g": [list(s) for s in self.g],
+            "mode_sequence": self.mode_sequence,
+            "via_points": self.via_points,
+            "predicted": self.predicted,
+            "reach_relaxed": self.reach_relaxed,
+            "reach_distance": self.reach_distance,
+        }
+
+
+def parse_target(target, n_obs: int) -> dict[int, float]:
+    """{index: value} with int indices in range and finite values (keys may be strings "3")."""
+    if not isinstance(target, dict) or not target:
+        raise InvalidInputError("target must be a non-empty mapping of observation index to value")
+    out: dict[int, float] = {}
+    for k, v in target.items():
+        try:
+            i = int(k)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"target index {k!r} is not an integer") from None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise InvalidInputError(f"target value for index {i} must be a finite number")
+        if not 0 <= i < n_obs:
+            raise InvalidInputError(f"target index {i} is outside the observation vector (0..{n_obs - 1})")
+        out[i] = float(v)
+    return out
+
+
+def plan(model, *, observation, joints, target) -> Plan:
+    """Plan for ``target`` from the current observation (Alg. II, steps 1–3, and via points).
+
+    Raises
+    ------
+    InvalidInputError : malformed observation, joints or target.
+    UnreachableTargetError : the target cannot be reached (with the reason).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    y = finite_vector(observation, model.scene.n_observations, "observation")
+    finite_vector(joints, model.scene.arm.n_joints, "joints")
+    tgt = parse_target(target, len(y))
+    # step 1: the owning group and the target mode
+    idx = sorted(tgt)
+    owners = {model.group_of(i) for i in idx}
+    if None in owners:
+        never = [i for i in idx if model.group_of(i) is None]
+        raise UnreachableTargetError(f"observation variable(s) {never} never moved during learning, so nothing is known to move them")
+    if len(owners) != 1:
+        raise UnreachableTargetError(f"indices {idx} belong to different groups {sorted(owners)}; a target must be one group")
+    group = owners.pop()
+    if sorted(model.groups[group]) != idx:
+        raise UnreachableTargetError(f"indices {idx} are only part of group {model.groups[group]}; give a value for each of its variables")
+    chain = model.chain(group)
+    tau = tuple(model.tip_mode(g) for g in chain)
+    if None in tau or tau not in model.reach.transitions:
+        raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed")
+    goal = np.array([tgt[i] for i in model.groups[group]])
+    # step 3: g† — bins of the current positions, boundary parameters whose R holds the target
+    want_bins = tuple(bin_label(y[model.groups[h]], model.settings.bin_width) for h in chain[1:])
+    best = None
+    for g, pts in model.reach.cells_of(tau):
+        dist = float(np.min(np.linalg.norm(pts - goal, axis=1)))
+        if dist > model.reach.radius[group]:
+            continue
+        off = sum(abs(int(a.split(";")[0]) - int(b.split(";")[0])) for (_, a), b in zip(g, want_bins))
+        score = (off, dist)
+        if best is None or score < best[0]:
+            best = (score, g, dist)
+    if best is None:
+        raise UnreachableTargetError(
+            f"target {_fmt(goal)} for group {group} lies outside every reachable region estimated during exploration")
+    (off, _), g, dist = best
+    t1 = time.perf_counter()
+    via, predicted = _via_points(model, y, chain, g, goal)
+    t2 = time.perf_counter()
+    return Plan(target=tgt, group=group, target_mode=tau[-1], tau=tau, g=g,
+                mode_sequence=[model.mode_groups(m) for m in tau], via_points=via, predicted=predicted,
+                reach_relaxed=off > 0, reach_distance=round(dist, 5),
+                timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{x:.3g}" for x in np.ravel(v)) + "]"
+
+
+def _via_points(model, y, chain, g, goal):
+    """Via points from the top of the chain down (Alg. II (b), our choice of face).
+
+    The face of group k+1 that group k must touch is the one whose observed pushes move
+    k+1 toward its own next subgoal — the target for the tip, else the next via point.
+    So the last link is decided first.  Each point is an observed contact moved to the
+    object's present position (III.11), then projected onto F = 0 by an NLP.
+    """
+    links = list(zip(chain, chain[1:]))
+    nxt_goal = goal
+    total = np.asarray(goal) - y[model.groups[chain[-1]]]  # the pushed group's whole displacement
+    points: dict[int, tuple] = {}
+    for k in range(len(links) - 1, -1, -1):
+        pusher, pushed = links[k]
+        b = model.boundary_between(pusher, pushed)
+        if b is None or b.contact_x is None or not len(b.contact_x) or pushed not in model.maps:
+            raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}")
+        want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
+        s_label = g[k][0] if k < len(g) else "c0:0"
+        point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
+        points[k] = (point, info)
+        nxt_goal = point
+        # the pusher travels to its via point, then along with everything it pushes (III.11)
+        total = (point - y[b.pusher_cols]) + model.maps[pushed].dlower_global(total)
+    via, predicted = [], []
+    for k, (pusher, pushed) in enumerate(links):
+        point, info = points[k]
+        start = y[model.groups[pusher]] if k == 0 else points[k - 1][0] * 0 + y[model.groups[pusher]]
+        via.append({"boundary": [pusher, pushed], "point": point.tolist(), **info})
+        predicted.append({"mode": model.mode_groups(model.tip_mode(pusher)), "group": pusher,
+                          "from": start.tolist(), "to": point.tolist(),
+                          "length": float(np.linalg.norm(point - start))})
+    tip = chain[-1]
+    predicted.append({"mode": model.mode_groups(model.tip_mode(tip)), "group": tip,
+                      "from": y[model.groups[tip]].tolist(), "to": np.asarray(goal).tolist(),
+                      "length": float(np.linalg.norm(np.asarray(goal) - y[model.groups[tip]]))})
+    return via, predicted
+
+
+def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarray, *,
+              pushed_total: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """The via point on boundary ``b`` that pushes the pushed group in direction ``want``.
+
+    Candidates are the observed contacts whose push moved the pushed group that way and
+    pushed straight (pusher motion along the push), moved to the pushed group's present
+    position; the middle of the face they describe (away from corners) is refined by
+    min t² s.t. F([p₀ + t·n; y_pushed]) = 0 — the via point on the SVM boundary, moved along the
+    push normal only.
+    """
+    y_pushed = y[b.pushed_cols]
+    gmap = model.maps[b.pushed]
+    seen = b.contacts_now(y_pushed, gmap)
+    signs = np.sign(b.contact_dv)
+    match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
+    if not np.any(match):
+        raise UnreachableTargetError("no push in the needed direction was ever observed")
+    n_out = b.push_normal(gmap, np.sign(want) if np.any(want) else signs[match][0])
+    u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
+    straight = np.abs(u @ -n_out) > 0.9 if seen.shape[1] > 1 else np.ones(len(seen), bool)
+    cand = seen[match & straight] if np.any(match & straight) else seen[match]
+    # the middle of the face: on the face line (median along the normal), halfway across the
+    # contacts' lateral extent — corners slip, and contacts often cluster near both corners
+    if cand.shape[1] == 2:
+        lat = np.array([-n_out[1], n_out[0]])
+        c_n = float(np.median(cand @ n_out))
+        lc = cand @ lat
+        lo, hi = np.percentile(lc, 10), np.percentile(lc, 90)
+        c_l = 0.5 * (lo + hi)
+        # "inside the reachable region" (DESIGN 10): where the pusher ends after the whole
+        # push must be a place it has reached; among those, the face's middle
+        best = None
+        for l in np.linspace(lo, hi, 9):
+            q = c_n * n_out + l * lat
+            miss = 0.0
+            if pushed_total is not None and b.pusher == 0:
+                end = q + gmap.dlower_global(pushed_total)
+                miss = max(0.0, model.reach.distance((model.tip_mode(0),), (), end) - model.reach.radius[0])
+            score = (round(miss, 3), abs(l - c_l))
+            if best is None or score < best[0]:
+                best = (score, q)
+        p0 = best[1]
+        info_reach = best[0][0]
+    else:
+        p0 = np.median(cand, axis=0)
+        info_reach = 0.0
+    info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
+            "contacts": int(len(cand)), "end_outside_reach": info_reach}
+    try:
+        p = _project(model, b, p0, y_pushed, n_out)
+        info["refined"] = True
+    except SolverError as exc:
+        p = p0
+        info.update({"refined": False, "solver": exc.status})
+    if np.linalg.norm(p - p0) > 2 * model.settings.reach_radius:
+        p, info["refined"] = p0, False  # F = 0 is far from every observed contact here: trust the data
+    info["contact_quality"] = round(contact_quality(model, b, p, n_out, y), 4)
+    return p, info
+
+
+_SOLVERS: dict = {}
+
+
+def _project(model, b, p0, y_pushed, n):
+    """The point p0 + t·n on F([p; y_pushed]) = 0 nearest p0 (CasADi/IPOPT, one solver per boundary).
+
+    Along the push normal only: where to touch across the face comes from the observed
+    contacts; F says how close to the face the contact begins.
+    """
+    key = (b.uid, "project")
+    dim = len(b.pusher_cols)
+    if key not in _SOLVERS:
+        t = ca.SX.sym("t")
+        prm = ca.SX.sym("prm", 2 * dim + len(b.pushed_cols))  # p0, n, y_pushed
+        p = prm[:dim] + t * prm[dim:2 * dim]
+        F = b.casadi()
+        nlp = {"x": t, "p": prm, "f": t**2, "g": F(ca.vertcat(p, prm[2 * dim:])) / b.f_range}
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 50}
+        _SOLVERS[key] = ca.nlpsol(f"via_{len(_SOLVERS)}", "ipopt", nlp, opts)
+    solver = _SOLVERS[key]
+    res = solver(x0=0.0, p=np.concatenate([p0, n, y_pushed]), lbg=0.0, ubg=0.0, lbx=-0.1, ubx=0.1)
+    status = solver.stats()["return_status"]
+    if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+        raise SolverError(f"via-point NLP did not converge: {status}", solver="ipopt", status=status)
+    return np.asarray(p0, float) + float(np.asarray(res["x"]).reshape(-1)[0]) * np.asarray(n, float)
