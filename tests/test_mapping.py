@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
-from planshift.mapping.mappings import KinematicMap, MotionMappings, PushMap
+from planshift.mapping import KinematicMap, MotionMappings, PushMap
 from planshift.modes.discovery import ModeDiscovery
 
 BASE = np.array([0.0, 0.5])

@@ -4,7 +4,7 @@ For one discretised value ``y_d`` of the upper group (a bin of the box
 position, say) and the observed boundary data of that bin in the lower group's
 space (the hand plane), :func:`fit_boundary` returns one
 :class:`~planshift.boundary.curve.BoundaryCurve` per connected component of the
-boundary — or a :class:`~planshift.boundary.curve.BoundaryPoint` per component
+boundary — or a :class:`~planshift.boundary.point.BoundaryPoint` per component
 when the lower group is 1-D (the boundary is then a point).
 
 Per component the fitter
@@ -43,19 +43,17 @@ from typing import Any, Mapping, Sequence
 import casadi as ca
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, minimum_spanning_tree, shortest_path
+from scipy.sparse.csgraph import (
+    connected_components,
+    minimum_spanning_tree,
+    shortest_path,
+)
 from scipy.spatial.distance import cdist
 
-from planshift.boundary.curve import (
-    NODE_F_TOL,
-    Boundary,
-    BoundaryCurve,
-    BoundaryPoint,
-    boundary_from_arrays,
-    segment_coefficients,
-)
+from planshift.boundary.curve import NODE_F_TOL, BoundaryCurve, segment_coefficients
 from planshift.boundary.nlp import curve_solver, point_solver, project_solver, solve
 from planshift.boundary.nlp import ipopt_options as _ipopt_options
+from planshift.boundary.point import Boundary, BoundaryPoint, boundary_from_arrays
 from planshift.errors import InvalidInputError, SolverError
 
 __all__ = [

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.mapping.mappings import KinematicMap, PushMap, _damped_pinv_solve
-
+from planshift.mapping.fitting import damped_pinv_solve
+from planshift.mapping.kinematic import KinematicMap
+from planshift.mapping.push import PushMap
 
 MIN_SUPPORT = 5.0  # effective number of nearby pushing steps below which the global fit is used
 
@@ -41,4 +42,4 @@ class GroupMap(PushMap):
 
     def dlower_global(self, dy_up) -> np.ndarray:
         """The global robust fit's inverse: for moving a contact far (no local extrapolation)."""
-        return _damped_pinv_solve(self.P_global_, np.asarray(dy_up, float).reshape(-1), self.damping)
+        return damped_pinv_solve(self.P_global_, np.asarray(dy_up, float).reshape(-1), self.damping)

@@ -1,0 +1,126 @@
+"""Numerical helpers the motion mappings share: input checks, ridge by GCV, damped pseudo-inverse, robust IRLS.
+
+The learned maps of paper III-D are linear least-squares problems; these are
+the solvers behind them (:mod:`~planshift.mapping.kinematic`, :mod:`~planshift.mapping.push`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from planshift.errors import InvalidInputError
+
+FORMAT_VERSION = 1  # of every mapping's to_arrays()
+
+
+def as_matrix(a, name: str, cols: int | None = None) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be numbers") from None
+    if arr.ndim == 1:
+        arr = arr[:, None] if cols == 1 else arr[None, :]
+    if arr.ndim != 2 or (cols is not None and arr.shape[1] != cols):
+        raise InvalidInputError(f"{name} must be a 2-D array" + ("" if cols is None else f" with {cols} columns"))
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite (no NaN or infinity)")
+    return arr
+
+
+def as_vector(v, name: str, size: int) -> np.ndarray:
+    try:
+        arr = np.asarray(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be a vector of numbers") from None
+    if arr.shape != (size,):
+        raise InvalidInputError(f"{name} must have {size} entries, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite (no NaN or infinity)")
+    return arr
+
+
+def ridge_gcv(Phi: np.ndarray, Y: np.ndarray, lambdas=None) -> tuple[np.ndarray, float]:
+    """Ridge regression Y ≈ Phi W with λ chosen by generalised cross-validation (one SVD)."""
+    N, P = Phi.shape
+    if P <= 64:
+        U, s, Vt = np.linalg.svd(Phi, full_matrices=False)
+        UtY = U.T @ Y
+        lo = -14
+    else:
+        # many features: the eigen-decomposition of the P×P Gram matrix is several times
+        # cheaper than the SVD of the tall N×P matrix; ridge weights below 1e-12·σ_max²
+        # would not be resolved through the squared spectrum, so the grid starts there
+        ev, V = np.linalg.eigh(Phi.T @ Phi)
+        ev, V = ev[::-1], V[:, ::-1]
+        s = np.sqrt(np.clip(ev, 0.0, None))
+        keep = s > s[0] * 1e-9
+        s, V = s[keep], V[:, keep]
+        Vt = V.T
+        UtY = (Vt @ (Phi.T @ Y)) / s[:, None]
+        lo = -12
+    resid0 = float(np.sum(Y**2) - np.sum(UtY**2))  # part of Y outside span(Phi)
+    smax = s[0] if s.size else 1.0
+    if lambdas is None:
+        lambdas = (smax**2) * np.logspace(lo, -1, 2 * (-1 - lo) + 1)
+    best = (np.inf, None)
+    for lam in lambdas:
+        f = s**2 / (s**2 + lam)
+        r = resid0 + float(np.sum(((1.0 - f)[:, None] * UtY) ** 2))
+        dof = float(np.sum(f))
+        if N - dof <= 1e-9:
+            continue
+        g = N * r / (N - dof) ** 2
+        if g < best[0]:
+            best = (g, lam)
+    lam = best[1] if best[1] is not None else float(lambdas[-1])
+    W = Vt.T @ ((s / (s**2 + lam))[:, None] * UtY)
+    return W, float(lam)
+
+
+def damped_pinv_solve(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
+    """Minimum-norm (damped least-squares) solution of J x = e.
+
+    λ² = (damping · σ_max(J))², so the damping is relative: it only matters near a
+    singularity, where it bounds the step instead of letting J⁺ blow up.
+    """
+    JJ = J @ J.T
+    lam2 = (damping**2) * max(float(np.linalg.eigvalsh(JJ)[-1]) if JJ.size else 0.0, 1e-300)
+    return J.T @ np.linalg.solve(JJ + lam2 * np.eye(JJ.shape[0]), e)
+
+
+def weighted_median(e: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Row-wise weighted median of e (Q, N) with weights w (Q, N)."""
+    order = np.argsort(e, axis=1)
+    es = np.take_along_axis(e, order, axis=1)
+    cw = np.cumsum(np.take_along_axis(w, order, axis=1), axis=1)
+    half = 0.5 * cw[:, -1:]
+    idx = np.argmax(cw >= half, axis=1)
+    return es[np.arange(len(e)), idx]
+
+
+def robust_linear(du: np.ndarray, dv: np.ndarray, iters: int = 30) -> tuple[np.ndarray, float]:
+    """Robust fit dv ≈ P du (IRLS: Huber from least squares, then Tukey's biweight).
+
+    Returns P (d_j, d_i) and the robust residual scale (1.4826·MAD of residual norms).
+    """
+    d_i = du.shape[1]
+    eps = 1e-12 * (float(np.mean(du**2)) + 1e-300)
+    w = np.ones(len(du))
+    P = None
+    s = 0.0
+    for it in range(iters):
+        A = (du * w[:, None]).T @ du + eps * np.eye(d_i)
+        P = np.linalg.solve(A, (du * w[:, None]).T @ dv).T
+        e = np.linalg.norm(dv - du @ P.T, axis=1)
+        s = 1.4826 * float(np.median(e))
+        if s <= 1e-15:
+            break
+        if it < 5:
+            c = 1.345 * s
+            w = np.where(e <= c, 1.0, c / np.maximum(e, 1e-300))
+        else:
+            c = 4.685 * s
+            w = np.clip(1.0 - (e / c) ** 2, 0.0, None) ** 2
+        if np.count_nonzero(w) < d_i + 1:
+            w = np.ones(len(du))
+            break
+    return P, max(s, 1e-12)

@@ -1,0 +1,245 @@
+"""Pushed group j → pushing group i: the contact Jacobian and its inverse, III.11 (paper III-D).
+
+While i pushes j (the mode in which j moves at the tip), the displacements obey
+Δy(j) = P(x) Δy(i), x = [y(i); y(j)] — a contact Jacobian that depends on the
+contact geometry (a disc pushing a box face: P = [1, 0]; at a corner the
+contact normal tilts it).  The displacement transform of III.11 is its
+minimum-norm inverse Δy(i) = P(x)⁺ Δy(j).
+
+* Contact Jacobian: **locally weighted linear regression** of Δy(j) on Δy(i),
+  weighted by a Gaussian kernel in x, shrunk towards the global linear fit.
+  The paper's assumption (II) is exactly that the pushed displacement is a
+  function of the pusher's, so the model is linear in Δy(i) by construction
+  and only its coefficients vary with the geometry.  Pushing data are scarce
+  (tens to a few hundred steps), and a local linear fit with a prior needs no
+  training, cannot overfit a handful of points, and extrapolates to the global
+  fit; the bandwidth is picked by leave-one-out cross-validation.
+
+III.11 is written Δy(i) = f̃(y(j) + Δy(j)) − f̃(y(j)) for a learned map
+f̃: Y_j → Y_i.  With a pusher that can touch the object anywhere along a face
+(the hand's y is free while it pushes a box along x) no such map exists — the
+hand position is not a function of the box position — but its differential
+P⁺ is well defined, and is what III.11 computes for small steps.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
+from planshift.mapping.fitting import (
+    FORMAT_VERSION,
+    as_matrix,
+    as_vector,
+    damped_pinv_solve,
+    robust_linear,
+    weighted_median,
+)
+
+
+# ---------------------------------------------------------------------------- j → i
+class PushMap:
+    """Contact Jacobian Δy(j) = P(x) Δy(i), x = [y(i); y(j)], and its inverse (III-D, III.11).
+
+    Learned from the steps in which group i pushes group j.  ``P(x)`` is the locally
+    weighted least-squares fit around x (Gaussian kernel in standardised x, bandwidth
+    by leave-one-out cross-validation), shrunk towards the global fit by ``prior``
+    pseudo-samples.
+
+    Parameters
+    ----------
+    bandwidths : candidate kernel widths in standardised units (``inf`` = global fit).
+    prior : weight of the global fit, in pseudo-samples.
+    damping : relative damping of the pseudo-inverse in :meth:`transform`.
+
+    Raises
+    ------
+    InvalidInputError : a parameter out of range.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> du = rng.normal(0, 0.02, (100, 2))
+    >>> x = rng.uniform(0, 1, (100, 3))
+    >>> pm = PushMap().fit(x, du, du[:, :1])   # the pushed object follows the pusher's x
+    >>> np.round(pm.transform(x[0], [0.01]), 4).tolist()
+    [0.01, 0.0]
+    """
+
+    def __init__(self, *, bandwidths=(0.15, 0.3, 0.6, 1.2, np.inf), prior: float = 1.0,
+                 damping: float = 1e-3) -> None:
+        bw = np.asarray(bandwidths, float).reshape(-1)
+        if bw.size == 0 or np.any(~(bw > 0)):
+            raise InvalidInputError("bandwidths must be positive")
+        if not (np.isfinite(prior) and prior > 0):
+            raise InvalidInputError("prior must be positive")
+        if not (np.isfinite(damping) and damping >= 0):
+            raise InvalidInputError("damping must be >= 0")
+        self.bandwidths, self.prior, self.damping = tuple(bw.tolist()), prior, damping
+        self.X_: np.ndarray | None = None
+
+    def fit(self, x, du, dv) -> "PushMap":
+        """Fit on contexts ``x`` (N, d_i + d_j), pusher steps ``du`` (N, d_i), pushed steps ``dv`` (N, d_j).
+
+        ``x`` is the configuration before the step: [y(i)(t−1); y(j)(t−1)].
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        InvalidInputError : shapes disagree, fewer than 3 samples, NaN/inf.
+        """
+        X = as_matrix(x, "x")
+        du = as_matrix(du, "du")
+        dv = as_matrix(dv, "dv")
+        if not (len(X) == len(du) == len(dv)):
+            raise InvalidInputError("x, du and dv must have the same number of rows")
+        if len(X) < 3:
+            raise InvalidInputError("need at least 3 pushing steps")
+        if X.shape[1] != du.shape[1] + dv.shape[1]:
+            raise InvalidInputError("x must be [y(pusher); y(pushed)]")
+        self.d_i_, self.d_j_ = du.shape[1], dv.shape[1]
+        self.X_, self.du_, self.dv_ = X.copy(), du.copy(), dv.copy()
+        self.x_mean_ = X.mean(0)
+        sd = X.std(0)
+        self.x_scale_ = np.where(sd > 1e-12, sd, 1.0)
+        self.Z_ = (X - self.x_mean_) / self.x_scale_
+        self.u2_ = float(np.mean(np.sum(du**2, axis=1))) or 1.0
+        self.P_global_, self.scale_ = robust_linear(du, dv)       # (d_j, d_i), residual scale
+        self.bandwidth_ = self._select_bandwidth()
+        res = dv - np.einsum("nji,ni->nj", self._local_P(self.Z_, self.bandwidth_), du)
+        self.rmse_ = float(np.sqrt(np.mean(res**2)))
+        return self
+
+    def _weights(self, Zq: np.ndarray, h: float) -> np.ndarray:
+        if np.isinf(h):
+            return np.ones((len(Zq), len(self.Z_)))
+        d2 = ((Zq[:, None, :] - self.Z_[None, :, :]) ** 2).sum(-1)
+        return np.exp(-0.5 * d2 / h**2)
+
+    def _solve_P(self, K: np.ndarray) -> np.ndarray:
+        """Robust local fit for each row of kernel weights K: (Q, d_j, d_i).
+
+        Weighted least squares with the global fit as a prior, then three reweightings by
+        Tukey's biweight of the residuals at the *local* robust scale (kernel-weighted
+        median, never below the global one): steps in which contact began or ended
+        part-way (the box moved less than the contact relation says) are outliers of the
+        relation and must not drag it, while a region whose Jacobian differs (a corner)
+        is fitted by its own samples.
+        """
+        lam = self.prior * self.u2_
+        du, dv = self.du_, self.dv_
+        uu = np.einsum("ni,nk->nik", du, du)
+        uv = np.einsum("ni,nj->nij", du, dv)
+        W = K
+        P = None
+        for it in range(4):
+            if it > 0:
+                e = np.linalg.norm(dv[None] - np.einsum("qji,ni->qnj", P, du), axis=2)
+                scale = np.maximum(1.4826 * weighted_median(e, K), self.scale_)
+                W = K * np.clip(1.0 - (e / (4.685 * scale[:, None])) ** 2, 0.0, None) ** 2
+            A = np.einsum("qn,nik->qik", W, uu) + lam * np.eye(self.d_i_)[None]
+            B = np.einsum("qn,nij->qij", W, uv) + lam * self.P_global_.T[None]
+            P = np.transpose(np.linalg.solve(A, B), (0, 2, 1))
+        return P
+
+    def _local_P(self, Zq: np.ndarray, h: float) -> np.ndarray:
+        return self._solve_P(self._weights(Zq, h))
+
+    def _select_bandwidth(self) -> float:
+        """Leave-one-out choice of the kernel width (over a deterministic subset beyond 400 rows)."""
+        N = len(self.Z_)
+        idx = np.arange(N) if N <= 400 else np.linspace(0, N - 1, 400).astype(int)
+        best = (np.inf, self.bandwidths[-1])
+        for h in self.bandwidths:
+            W = self._weights(self.Z_[idx], h)
+            W[np.arange(len(idx)), idx] = 0.0
+            P = self._solve_P(W)
+            err = self.dv_[idx] - np.einsum("nji,ni->nj", P, self.du_[idx])
+            # median, not mean: the steps in which the pusher first reaches the object
+            # (it covers a gap, then pushes) are outliers of the contact relation
+            score = float(np.median(np.sum(err**2, axis=1)))
+            if score < best[0] * (1 - 1e-9):
+                best = (score, h)
+        return float(best[1])
+
+    def _require(self) -> None:
+        if self.X_ is None:
+            raise NotFittedError("PushMap is not fitted")
+
+    def jacobian(self, x) -> np.ndarray:
+        """P(x): (d_j, d_i) for one x = [y(i); y(j)], (Q, d_j, d_i) for many.
+
+        Raises
+        ------
+        NotFittedError, InvalidInputError
+        """
+        self._require()
+        single = np.ndim(x) == 1
+        X = as_matrix(x, "x", self.d_i_ + self.d_j_)
+        P = self._local_P((X - self.x_mean_) / self.x_scale_, self.bandwidth_)
+        return P[0] if single else P
+
+    def forward(self, x, du) -> np.ndarray:
+        """Predicted pushed displacement Δy(j) = P(x) Δy(i) for one x and pusher step du."""
+        du = as_vector(du, "du", self.d_i_)
+        return self.jacobian(as_vector(x, "x", self.d_i_ + self.d_j_)) @ du
+
+    def transform(self, x, dv) -> np.ndarray:
+        """Pusher displacement Δy(i) = P(x)⁺ Δy(j) that realises pushed displacement ``dv`` (III.11).
+
+        Parameters
+        ----------
+        x : (d_i + d_j,) current [y(i); y(j)].
+        dv : (d_j,) desired displacement of the pushed group.
+
+        Returns
+        -------
+        (d_i,) Δy(i), the minimum-norm one (e.g. straight along the contact normal).
+
+        Raises
+        ------
+        NotFittedError, InvalidInputError
+        """
+        dv = as_vector(dv, "dv", self.d_j_)
+        P = self.jacobian(as_vector(x, "x", self.d_i_ + self.d_j_))
+        return damped_pinv_solve(P, dv, self.damping)
+
+    def support(self, x) -> float:
+        """Kernel weight of the training data at x (effective number of nearby pushing steps)."""
+        self._require()
+        z = (as_vector(x, "x", self.d_i_ + self.d_j_) - self.x_mean_) / self.x_scale_
+        if np.isinf(self.bandwidth_):
+            return float(len(self.Z_))
+        return float(np.exp(-0.5 * ((self.Z_ - z) ** 2).sum(1) / self.bandwidth_**2).sum())
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain arrays (npz-safe, no pickle)."""
+        self._require()
+        return {"format_version": np.array(FORMAT_VERSION), "kind": np.array("PushMap"),
+                "X": self.X_.copy(), "du": self.du_.copy(), "dv": self.dv_.copy(),
+                "bandwidths": np.array(self.bandwidths, float),
+                "params": np.array([self.prior, self.damping, self.bandwidth_, self.scale_], float)}
+
+    @classmethod
+    def from_arrays(cls, a: Mapping[str, np.ndarray]) -> "PushMap":
+        """Rebuild from :meth:`to_arrays` (refits deterministically from the stored data).
+
+        Raises
+        ------
+        ModelFormatError : wrong kind/version or inconsistent arrays.
+        """
+        try:
+            if int(np.asarray(a["format_version"])) != FORMAT_VERSION or str(np.asarray(a["kind"])) != "PushMap":
+                raise ModelFormatError("not a PushMap of format version 1")
+            p = np.asarray(a["params"], float)
+            pm = cls(bandwidths=np.asarray(a["bandwidths"], float), prior=float(p[0]), damping=float(p[1]))
+            pm.fit(a["X"], a["du"], a["dv"])
+            return pm
+        except ModelFormatError:
+            raise
+        except (KeyError, ValueError, TypeError, IndexError, InvalidInputError) as exc:
+            raise ModelFormatError(f"not a valid PushMap: {exc}") from None
