@@ -7,35 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.errors import InvalidInputError
-
 FORMAT_VERSION = 1  # of every mapping's to_arrays()
 
 
-def as_matrix(a, name: str, cols: int | None = None) -> np.ndarray:
-    try:
-        arr = np.asarray(a, dtype=float)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{name} must be numbers") from None
-    if arr.ndim == 1:
-        arr = arr[:, None] if cols == 1 else arr[None, :]
-    if arr.ndim != 2 or (cols is not None and arr.shape[1] != cols):
-        raise InvalidInputError(f"{name} must be a 2-D array" + ("" if cols is None else f" with {cols} columns"))
-    if not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"{name} must be finite (no NaN or infinity)")
-    return arr
-
-
-def as_vector(v, name: str, size: int) -> np.ndarray:
-    try:
-        arr = np.asarray(v, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{name} must be a vector of numbers") from None
-    if arr.shape != (size,):
-        raise InvalidInputError(f"{name} must have {size} entries, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"{name} must be finite (no NaN or infinity)")
-    return arr
 
 
 def ridge_gcv(Phi: np.ndarray, Y: np.ndarray, lambdas=None) -> tuple[np.ndarray, float]:

@@ -45,11 +45,10 @@ import numpy as np
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
 from planshift.mapping.fitting import (
     FORMAT_VERSION,
-    as_matrix,
-    as_vector,
     damped_pinv_solve,
     ridge_gcv,
 )
+from planshift.validation import finite_matrix, finite_vector
 
 _TRIG_MAX_FEATURES = 729  # 3**6
 
@@ -129,8 +128,8 @@ class KinematicMap:
         ------
         InvalidInputError : shapes disagree, fewer samples than 2·n + 1, NaN/inf.
         """
-        theta = as_matrix(theta, "theta")
-        y = as_matrix(y, "y", None if np.ndim(y) == 2 else 1)
+        theta = finite_matrix(theta, "theta")
+        y = finite_matrix(y, "y", None if np.ndim(y) == 2 else 1)
         if len(theta) != len(y):
             raise InvalidInputError(f"theta has {len(theta)} rows but y has {len(y)}")
         n = theta.shape[1]
@@ -173,7 +172,7 @@ class KinematicMap:
         """
         self._require()
         single = np.ndim(theta) == 1
-        th = as_matrix(theta, "theta", self.n_joints_)
+        th = finite_matrix(theta, "theta", self.n_joints_)
         out = self._features(th)[0] @ self.W_
         return out[0] if single else out
 
@@ -186,7 +185,7 @@ class KinematicMap:
         """
         self._require()
         single = np.ndim(theta) == 1
-        th = as_matrix(theta, "theta", self.n_joints_)
+        th = finite_matrix(theta, "theta", self.n_joints_)
         _, d = self._features(th, deriv=True)
         J = np.einsum("knp,pd->kdn", d, self.W_)
         return J[0] if single else J
@@ -221,8 +220,8 @@ class KinematicMap:
         NotFittedError, InvalidInputError
         """
         self._require()
-        theta = as_vector(theta, "theta", self.n_joints_)
-        dy = as_vector(dy, "dy", self.n_outputs_)
+        theta = finite_vector(theta, self.n_joints_, "theta")
+        dy = finite_vector(dy, self.n_outputs_, "dy")
         it = self.iterations if iterations is None else int(iterations)
         lo = hi = None
         if bounds is not None:
@@ -235,8 +234,8 @@ class KinematicMap:
                     lo, hi = bounds
                 except (TypeError, ValueError):
                     raise InvalidInputError("bounds must be a pair (lo, hi)") from None
-                lo = as_vector(lo, "bounds lo", self.n_joints_)
-                hi = as_vector(hi, "bounds hi", self.n_joints_)
+                lo = finite_vector(lo, self.n_joints_, "bounds lo")
+                hi = finite_vector(hi, self.n_joints_, "bounds hi")
                 if np.any(lo > hi):
                     raise InvalidInputError("bounds must have lo <= hi")
         target = self.predict(theta) + dy
@@ -250,7 +249,7 @@ class KinematicMap:
                     break
                 dth[free] += damped_pinv_solve(self.jacobian(cur)[:, free], e, self.damping)
             if null_space is not None:
-                z = as_vector(null_space, "null_space", self.n_joints_)
+                z = finite_vector(null_space, self.n_joints_, "null_space")
                 J = self.jacobian(theta + dth)[:, free]
                 zf = z[free]
                 dth[free] += zf - damped_pinv_solve(J, J @ zf, self.damping)

@@ -12,9 +12,10 @@ from typing import Mapping
 import numpy as np
 
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
-from planshift.mapping.fitting import FORMAT_VERSION, as_vector
+from planshift.mapping.fitting import FORMAT_VERSION
 from planshift.mapping.kinematic import KinematicMap
 from planshift.mapping.push import PushMap
+from planshift.validation import finite_vector
 
 
 # ---------------------------------------------------------------------------- chain
@@ -146,8 +147,8 @@ class MotionMappings:
         y = np.asarray(y, dtype=float).reshape(-1)
         if y.size < ell:
             raise InvalidInputError(f"y must have at least {ell} entries")
-        y = as_vector(y, "y", y.size)
-        d = as_vector(dy, "dy", len(self.groups_[group]))
+        y = finite_vector(y, y.size, "y")
+        d = finite_vector(dy, len(self.groups_[group]), "dy")
         g = group
         while g != to_group:
             p = self._pusher_of(g)

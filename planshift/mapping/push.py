@@ -30,12 +30,11 @@ import numpy as np
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
 from planshift.mapping.fitting import (
     FORMAT_VERSION,
-    as_matrix,
-    as_vector,
     damped_pinv_solve,
     robust_linear,
     weighted_median,
 )
+from planshift.validation import finite_matrix, finite_vector
 
 
 # ---------------------------------------------------------------------------- j → i
@@ -92,9 +91,9 @@ class PushMap:
         ------
         InvalidInputError : shapes disagree, fewer than 3 samples, NaN/inf.
         """
-        X = as_matrix(x, "x")
-        du = as_matrix(du, "du")
-        dv = as_matrix(dv, "dv")
+        X = finite_matrix(x, "x")
+        du = finite_matrix(du, "du")
+        dv = finite_matrix(dv, "dv")
         if not (len(X) == len(du) == len(dv)):
             raise InvalidInputError("x, du and dv must have the same number of rows")
         if len(X) < 3:
@@ -179,14 +178,14 @@ class PushMap:
         """
         self._require()
         single = np.ndim(x) == 1
-        X = as_matrix(x, "x", self.d_i_ + self.d_j_)
+        X = finite_matrix(x, "x", self.d_i_ + self.d_j_)
         P = self._local_P((X - self.x_mean_) / self.x_scale_, self.bandwidth_)
         return P[0] if single else P
 
     def forward(self, x, du) -> np.ndarray:
         """Predicted pushed displacement Δy(j) = P(x) Δy(i) for one x and pusher step du."""
-        du = as_vector(du, "du", self.d_i_)
-        return self.jacobian(as_vector(x, "x", self.d_i_ + self.d_j_)) @ du
+        du = finite_vector(du, self.d_i_, "du")
+        return self.jacobian(finite_vector(x, self.d_i_ + self.d_j_, "x")) @ du
 
     def transform(self, x, dv) -> np.ndarray:
         """Pusher displacement Δy(i) = P(x)⁺ Δy(j) that realises pushed displacement ``dv`` (III.11).
@@ -204,14 +203,14 @@ class PushMap:
         ------
         NotFittedError, InvalidInputError
         """
-        dv = as_vector(dv, "dv", self.d_j_)
-        P = self.jacobian(as_vector(x, "x", self.d_i_ + self.d_j_))
+        dv = finite_vector(dv, self.d_j_, "dv")
+        P = self.jacobian(finite_vector(x, self.d_i_ + self.d_j_, "x"))
         return damped_pinv_solve(P, dv, self.damping)
 
     def support(self, x) -> float:
         """Kernel weight of the training data at x (effective number of nearby pushing steps)."""
         self._require()
-        z = (as_vector(x, "x", self.d_i_ + self.d_j_) - self.x_mean_) / self.x_scale_
+        z = (finite_vector(x, self.d_i_ + self.d_j_, "x") - self.x_mean_) / self.x_scale_
         if np.isinf(self.bandwidth_):
             return float(len(self.Z_))
         return float(np.exp(-0.5 * ((self.Z_ - z) ** 2).sum(1) / self.bandwidth_**2).sum())
