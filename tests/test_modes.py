@@ -5,6 +5,8 @@ permuted observation, noise, spikes, resets, a late group), then the DART
 ``paper`` scene: groups on seeds 0–9 with the observation permuted and noise
 σ = 1e-3, and online discovery of object 2 in a later phase.
 """
+import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -13,6 +15,7 @@ import pytest
 from planshift.errors import InvalidInputError, ModelFormatError, NotFittedError
 from planshift.modes.discovery import BoundaryData, ModeDiscovery, robust_noise_scale
 
+OLD_FILE = Path(__file__).resolve().parent / "data" / "modes_v1.npz"
 W, R, BAND = 0.1, 0.05, 0.15  # synthetic object half-width, hand radius, contact band |y|
 
 
@@ -245,6 +248,34 @@ def test_fit_is_deterministic_and_serialises_without_pickle(tmp_path):
         ModeDiscovery.from_arrays(bad)
     with pytest.raises(ModelFormatError):
         ModeDiscovery.from_arrays({k: v for k, v in a.to_arrays().items() if k != "Y"})
+
+
+def test_a_discovery_written_before_the_split_loads_and_continues_unchanged():
+    """tests/data/modes_v1.npz holds a ModeDiscovery (file format 1) saved by the code before
+    it was split into parts (issue 11), with its summary, its next 300 answers and its state
+    after them: it loads, reports the same, writes back the same arrays under the same names,
+    and goes on alike.  Written at commit 8959043 by ``ModeDiscovery(warmup=50).fit(log)`` with
+    ``log = chain_stream(n_objects=2, seed=1, permute=2, steps=700, links=[0.8, 0.65], drift=0.0)``,
+    then ``observe`` of the stream below."""
+    with np.load(OLD_FILE, allow_pickle=False) as z:
+        stored = {k: z[k] for k in z.files}
+    summary = json.loads(str(stored.pop("__summary__")))
+    summary_after = json.loads(str(stored.pop("__summary_after__")))
+    answers = stored.pop("__answers__").tolist()
+    after = {k[len("__after_"):-2]: stored.pop(k) for k in list(stored) if k.startswith("__after_")}
+    md = ModeDiscovery.from_arrays(stored)
+    assert md.summary() == summary
+    out = md.to_arrays()
+    assert list(out) == list(stored)  # the same names, in the same order
+    for k, v in stored.items():
+        assert out[k].dtype == v.dtype and np.array_equal(out[k], v, equal_nan=v.dtype.kind == "f"), k
+    more = chain_stream(n_objects=2, seed=9, permute=2, steps=300, links=[0.8, 0.65], drift=0.0)
+    got = [md.observe(more.y[t], theta=more.theta[t], new_episode=t % 100 == 0) for t in range(300)]
+    assert [-1 if a is None else a for a in got] == answers
+    assert md.summary() == summary_after
+    out = md.to_arrays()
+    for k, v in after.items():
+        assert np.array_equal(out[k], v), k
 
 
 def test_bad_input_is_refused():
