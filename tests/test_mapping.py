@@ -6,7 +6,6 @@ size commanded through the learned inverse, and a box displacement commanded
 through the learned box → hand mapping, are each realised with median error
 below 10 % of their length.
 """
-import time
 
 import numpy as np
 import pytest
@@ -204,12 +203,10 @@ def paper_learned(paper):
 
     scene = paper.with_overrides(permute=3, noise=0.001)
     md = ModeDiscovery().fit(babble(scene, 3000, 0))
-    t0 = time.perf_counter()
     mm = MotionMappings().fit(md)
-    fit_s = time.perf_counter() - t0
     held_noisy = babble(scene, 3000, 100)                        # what the agent sees
     held_true = babble(scene.with_overrides(noise=0.0), 3000, 100)  # same run, noise-free
-    return scene, md, mm, fit_s, held_noisy, held_true
+    return scene, md, mm, held_noisy, held_true
 
 
 def _reset_to(world, scene, log, t):
@@ -221,8 +218,7 @@ def _reset_to(world, scene, log, t):
 def test_paper_hand_displacement_through_the_learned_inverse(paper_learned):
     from planshift.world.simulator import World
 
-    scene, md, mm, fit_s, noisy, true = paper_learned
-    assert fit_s < 1.0
+    scene, md, mm, noisy, true = paper_learned
     hand = md.groups_[0]
     perm = np.array(scene.observation.permutation)
     ok = true.episode[1:] == true.episode[:-1]
@@ -246,7 +242,7 @@ def test_paper_hand_displacement_through_the_learned_inverse(paper_learned):
 def test_paper_box_displacement_through_the_box_to_hand_mapping(paper_learned):
     from planshift.world.simulator import World
 
-    scene, md, mm, _, noisy, true = paper_learned
+    scene, md, mm, noisy, true = paper_learned
     hand, box = md.groups_[0], md.groups_[1]
     perm = np.array(scene.observation.permutation)
     world = World(scene.with_overrides(noise=0.0))

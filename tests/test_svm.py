@@ -112,8 +112,8 @@ def test_reduced_fit_reports_its_working_set(reduced):
     assert rep["n_points"] == len(d) and rep["n_working"] <= 300
     assert rep["n_support"] == len(svm.dual_coef_) > 0
     assert svm.status_.is_optimal(svm.kkt_tol)
-    if rep["certified"]:
-        assert rep["left_out_violating"] == 0
+    # few support vectors (~110 of 1500): the rounds go on until the full QP is certified
+    assert rep["certified"] and rep["left_out_violating"] == 0, rep
     # support vectors are training rows, in original units
     assert np.array_equal(svm.support_vectors_, X[svm.support_])
 
@@ -143,7 +143,8 @@ def test_subsampled_working_set_keeps_the_points_nearest_the_zero_set():
 ])
 def test_working_set_fit_is_as_accurate_as_libsvm(sigma, nu, certified):
     """3000 shell points, working sets of at most 400: balanced accuracy >= libsvm's - 0.5 points."""
-    sklearn_svm = pytest.importorskip("sklearn.svm")
+    from sklearn import svm as sklearn_svm  # a declared test dependency: missing fails, never skips
+
     X, d = shell_data(3000, seed=3000)
     Xt, dt = shell_data(20000, seed=3001)
     ours = BoundarySVM(sigma=sigma, nu=nu, max_points=400, random_state=0).fit(X, d)
@@ -276,15 +277,14 @@ def test_solver_not_reaching_tolerance_raises_with_osqp_status():
 
 # ----------------------------------------------------------------------- vs libsvm
 def test_balanced_accuracy_not_below_libsvm_on_paper_data():
-    sklearn_svm = pytest.importorskip("sklearn.svm")
-    if PAPER_NPZ.exists():
-        with np.load(PAPER_NPZ) as z:
-            X, d = np.asarray(z["X"], float), np.asarray(z["d"], float)
-        tr, te = stratified_split(d, 0.3, np.random.default_rng(12))
-        X, d, Xt, dt = X[tr], d[tr], X[te], d[te]
-    else:  # the stand-in until the DART-generated file exists
-        X, d = paper_like_boundary_data(3400, seed=12)
-        Xt, dt = paper_like_boundary_data(10000, seed=1012)
+    from sklearn import svm as sklearn_svm  # a declared test dependency: missing fails, never skips
+
+    # B_12 from the DART world, in the repository: a missing file fails the run (no synthetic stand-in)
+    assert PAPER_NPZ.is_file(), f"{PAPER_NPZ} is missing (it is part of the repository)"
+    with np.load(PAPER_NPZ) as z:
+        X, d = np.asarray(z["X"], float), np.asarray(z["d"], float)
+    tr, te = stratified_split(d, 0.3, np.random.default_rng(12))
+    X, d, Xt, dt = X[tr], d[tr], X[te], d[te]
     ours = BoundarySVM(random_state=0).fit(X, d)
     S, St = ours.scaler_.transform(X), ours.scaler_.transform(Xt)
     lib = sklearn_svm.SVC(kernel="rbf", gamma=1.0 / ours.sigma_**2, C=ours.nu_,
