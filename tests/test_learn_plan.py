@@ -1,6 +1,7 @@
 """The learning protocol, the model file, planning refusals and Task 1 on the real DART world (issues 5, 6).
 
-Learning the default protocol takes ~15 s, so this module is marked slow.
+Learning the default protocol takes ~10 s, so this module is marked slow; it uses the session's
+shared paper model (``paper_model`` in conftest).
 """
 import json
 import subprocess
@@ -9,9 +10,10 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import read_header, with_header
 from planshift.planning.controller import rollout
 from planshift.errors import InvalidInputError, ModelFormatError, UnreachableTargetError
-from planshift.learning.protocol import Budget, learn
+from planshift.learning.protocol import Budget
 from planshift.learning.model import Model
 from planshift.planning.planner import plan
 from planshift.world.simulator import World
@@ -20,8 +22,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def model():
-    return learn("paper", seed=2)
+def model(paper_model):
+    return paper_model
 
 
 @pytest.fixture(scope="module")
@@ -80,15 +82,22 @@ def test_damaged_model_files_are_refused(tmp_path, model):
 def test_wrong_version_is_refused(model):
     from planshift.learning import modelio
 
-    tree = model.to_tree()
-    data = modelio.dumps(tree)
-    orig = modelio.VERSION
-    try:
-        modelio.VERSION = orig + 1
-        with pytest.raises(ModelFormatError, match="version"):
-            modelio.loads(data)
-    finally:
-        modelio.VERSION = orig
+    data = model.to_bytes()
+    header = read_header(data)
+    header["version"] = modelio.VERSION + 1
+    with pytest.raises(ModelFormatError, match="version"):
+        Model.from_bytes(with_header(data, header))
+
+
+def test_a_setting_edited_in_the_header_is_refused(model):
+    """A model whose __meta__ says another β (settings.hand_step) is not the model that was learned."""
+    data = model.to_bytes()
+    header = read_header(data)
+    assert header["tree"]["settings"]["hand_step"] == model.settings.hand_step
+    header["tree"]["settings"]["hand_step"] = 2 * model.settings.hand_step
+    with pytest.raises(ModelFormatError, match="checksum"):
+        Model.from_bytes(with_header(data, header))
+    assert Model.from_bytes(with_header(data, read_header(data))).settings == model.settings
 
 
 @pytest.mark.parametrize("target, words", [
@@ -159,5 +168,6 @@ def test_cli_learn_inspect_plan_run(tmp_path):
     res = json.loads(r.stdout)
     for key in ("success", "final_error", "steps", "mode_sequence", "replans"):
         assert key in res
+    assert res["success"] is True and res["final_error"] <= 0.01 and res["mode_sequence"] == [[0]], res
     r = _cli("plan", "--model", str(tmp_path / "nope.npz"), "--target", "0=1")
     assert r.returncode == 2 and "Traceback" not in r.stderr

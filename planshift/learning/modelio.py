@@ -2,9 +2,14 @@
 
 Layout: every array of every component is stored under ``"<component>/<name>"``;
 the header ``__meta__`` (UTF-8 JSON as a uint8 array) holds the format name and
-version, every non-array value, and a SHA-256 over all arrays (name, dtype,
+version, every non-array value (the ``tree``: scene, settings, statistics, …),
+and a SHA-256 over the tree (its canonical JSON) and all arrays (name, dtype,
 shape, bytes).  Loading uses ``allow_pickle=False`` and rejects a wrong format
-or version, a truncated file and any change to an array (checksum).
+or version, a truncated file and any change to an array or to a header value.
+
+Version 1 files (written before the header was covered) still load: their
+checksum covers the arrays only.  A version 2 file relabelled as version 1 does
+not, since its checksum is not the arrays-only one.
 """
 from __future__ import annotations
 
@@ -19,11 +24,20 @@ import numpy as np
 from planshift.errors import ModelFormatError
 
 FORMAT = "planshift-model"
-VERSION = 1
+VERSION = 2
+READABLE = (1, 2)  # 1: the checksum covers the arrays only; 2: the header's tree too
 
 
-def _digest(arrays: dict[str, np.ndarray]) -> str:
+def _canonical(tree: Any) -> bytes:
+    """The tree as JSON with sorted keys and no spaces: what a reader re-derives from the header."""
+    return json.dumps(tree, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _digest(arrays: dict[str, np.ndarray], tree: Any = None, *, version: int = VERSION) -> str:
     h = hashlib.sha256()
+    if version >= 2:
+        h.update(b"tree\0")
+        h.update(_canonical(tree))
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(name.encode())
@@ -72,11 +86,13 @@ def join(meta: Any, arrays: dict[str, np.ndarray]) -> Any:
 def dumps(tree: dict[str, Any]) -> bytes:
     """Serialise a nested dict of arrays and JSON values to npz bytes."""
     meta, arrays = split(tree)
-    header = {"format": FORMAT, "version": VERSION, "sha256": _digest(arrays), "tree": meta}
     try:
-        text = json.dumps(header, allow_nan=False)
+        # the tree as a reader will parse it (JSON turns tuples into lists, keys into strings)
+        meta = json.loads(json.dumps(meta, allow_nan=False))
     except ValueError as exc:
         raise ModelFormatError(f"model holds a non-finite value: {exc}") from None
+    header = {"format": FORMAT, "version": VERSION, "sha256": _digest(arrays, meta), "tree": meta}
+    text = json.dumps(header, allow_nan=False)
     buf = io.BytesIO()
     np.savez_compressed(buf, __meta__=np.frombuffer(text.encode(), dtype=np.uint8), **arrays)
     return buf.getvalue()
@@ -103,8 +119,12 @@ def loads(data: bytes) -> dict[str, Any]:
         raise ModelFormatError("model header is not valid JSON") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise ModelFormatError("not a planshift model file")
-    if header.get("version") != VERSION:
-        raise ModelFormatError(f"model format version {header.get('version')!r} is not supported (this planshift reads {VERSION})")
-    if header.get("sha256") != _digest(arrays):
+    version = header.get("version")
+    if isinstance(version, bool) or version not in READABLE:
+        raise ModelFormatError(f"model format version {version!r} is not supported (this planshift reads "
+                               f"{', '.join(map(str, READABLE))})")
+    if not isinstance(header.get("tree"), dict):
+        raise ModelFormatError("model header has no tree of values")
+    if header.get("sha256") != _digest(arrays, header["tree"], version=version):
         raise ModelFormatError("model file checksum mismatch: the file was modified or damaged")
     return join(header["tree"], arrays)
