@@ -1,9 +1,8 @@
-"""Figures (paper Figs 10–14) and the demo, on one small model learned once for the module.
+"""Figures (paper Figs 10–14) and the demo, on the session's shared paper model (conftest).
 
-The budget is cut (1500 + 100 + 100 steps) so the module stays quick; what is checked is that
-every figure is a real PNG of some substance for whatever that model learned, and that the demo
-runs end to end on a saved model and returns a JSON-able summary — not the paper's numbers
-(``bench/tasks.py`` measures those).
+What is checked is that every figure is a real PNG of some substance for what that model learned,
+and that the demo runs end to end on a saved model, solves the paper's three tasks on it and
+returns a JSON-able summary (``bench/tasks.py`` measures the tasks over many seeds).
 """
 from __future__ import annotations
 
@@ -14,7 +13,6 @@ import numpy as np
 import pytest
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-SMALL = {"babble_steps": 1500, "explore2_steps": 100, "explore3_steps": 100}
 
 
 def _png_size(data: bytes) -> tuple[int, int]:
@@ -34,17 +32,13 @@ def assert_png(data: bytes, *, min_bytes: int = 15_000, min_px: int = 300) -> No
 
 
 @pytest.fixture(scope="module")
-def model():
-    from planshift.learning.protocol import learn
-
-    return learn("paper", seed=0, budget=SMALL)
+def model(paper_model):
+    return paper_model
 
 
 @pytest.fixture(scope="module")
-def model_path(model, tmp_path_factory):
-    path = tmp_path_factory.mktemp("model") / "small.npz"
-    model.save(path)
-    return path
+def model_path(paper_model_path):
+    return paper_model_path
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +61,7 @@ def test_boundaries_png_with_missing_bins_uses_nearest(model):
     from planshift.figures import boundaries_png, hand_boundary, pick_bins
 
     b, data = hand_boundary(model)
-    assert b is not None, "a 1500-step babble on paper touches the box"
+    assert b is not None, "a 3000-step babble on paper touches the box"
     chosen = pick_bins(model, b, data, bins=[-5.0, 40.0])  # far outside any rail position
     assert len(chosen) == 2
     assert all(lab in b.curves for lab, _ in chosen)
@@ -122,13 +116,11 @@ def test_run_demo_on_a_saved_model(model_path, tmp_path):
     out = run_demo(out_dir=tmp_path / "out", seed=0, model=str(model_path))
     json.dumps(out, allow_nan=False)  # what the CLI prints must be strict JSON
     assert [t["task"] for t in out["tasks"]] == ["Task 1", "Task 2", "Task 3"]
-    for t in out["tasks"]:
-        assert isinstance(t["success"], bool)
-        if t["refused"]:
-            assert t["reason"]
-        else:
-            assert {"final_error", "steps", "mode_sequence", "replans"} <= set(t)
-            assert np.isfinite(t["final_error"])
+    for t in out["tasks"]:  # this model solves all three from seed 0's start (tests/test_tasks.py)
+        assert t["success"] is True and not t["refused"], t
+        assert {"final_error", "steps", "mode_sequence", "replans"} <= set(t)
+        assert t["final_error"] <= 0.01
+    assert [len(t["mode_sequence"]) for t in out["tasks"]] == [1, 2, 3]
     assert set(out["figures"]) == {"boundaries", "nodes", "task1", "task2", "task3", "overview"}
     assert "figure_errors" not in out
     for path in out["figures"].values():

@@ -148,25 +148,47 @@ def test_plan_then_step_loop_reaches_the_target(learned, http):
     assert np.allclose(roll["trajectory"], traj, atol=1e-9) and roll["steps"] == len(steps) - 1
 
 
-def test_harder_targets_get_a_plan_or_a_reason(learned, http):
-    """Tasks 2 and 3 (through the box): a plan, or a 422 with the planner's reason — never a 500."""
+TASK_MODES = {"Task 2": (TASK2, [[0], [0, 1]]), "Task 3": (TASK3, [[0], [0, 1], [0, 1, 2]])}
+
+
+@pytest.mark.parametrize("name", list(TASK_MODES))
+def test_tasks_through_the_box_plan_and_succeed_in_the_service(learned, http, name):
+    """Tasks 2 and 3 on the model the service learned (paper, seed 0 — the library's shared model of
+    tests/test_tasks.py): planned through the modes, and executed with success in the service's world."""
     _, info = learned
+    target, modes = TASK_MODES[name]
     obs = World("paper").reset(seed=0)
-    for target in (TASK2, TASK3):
-        r = http.post(f"/v1/models/{info['model_id']}/plans",
-                      json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": target})
-        if r.status_code == 201:
-            assert len(r.json()["mode_sequence"]) >= 2  # the hand must push something
-        else:
-            assert problem(r, 422, "unreachable-target")["reason"]
-    out = http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK2, "seed": 0})
-    if out.status_code == 200:
-        roll = out.json()
-        assert roll["steps"] > 0 and roll["trajectory"] and isinstance(roll["success"], bool)
-        again = http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK2, "seed": 0}).json()
-        assert again == roll  # deterministic for a seed
-    else:
-        assert problem(out, 422, "unreachable-target")["reason"]
+    r = http.post(f"/v1/models/{info['model_id']}/plans",
+                  json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": target})
+    assert r.status_code == 201, r.text
+    assert r.json()["mode_sequence"] == modes
+    out = http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": target, "seed": 0})
+    assert out.status_code == 200, out.text
+    roll = out.json()
+    assert roll["success"] is True, roll["reason"]
+    assert roll["final_error"] <= 0.01
+    (index, value), = target.items()
+    assert abs(roll["trajectory"][-1][int(index)] - value) <= 0.01  # the world's true state
+    assert roll["planned_mode_sequence"] == modes and roll["mode_sequence"] == modes
+    again = http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": target, "seed": 0}).json()
+    assert again == roll  # deterministic for a seed
+
+
+def test_task3_step_loop_pushes_the_disc_with_the_box(learned, http):
+    """Task 3 closed through POST /v1/plans/{id}/step with the client's own DART world."""
+    _, info = learned
+    world = World("paper")
+    obs = world.reset(seed=0)
+    r = http.post(f"/v1/models/{info['model_id']}/plans",
+                  json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK3})
+    assert r.status_code == 201, r.text
+    steps, obs, traj = _close_loop(http, r.json()["id"], world, obs)
+    assert steps[-1]["done"] and steps[-1]["success"], steps[-1]
+    assert abs(obs.y_true[3] - 1.9) <= 0.01 and obs.y_true[2] > 1.2  # the disc at 1.9, the box beside it
+    executed = [s["mode"] for s in steps if s["mode"] is not None]
+    assert [m for k, m in enumerate(executed) if k == 0 or m != executed[k - 1]] == [[0], [0, 1], [0, 1, 2]]
+    roll = http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK3, "seed": 0}).json()
+    assert np.allclose(roll["trajectory"], traj, atol=1e-9)  # the same motion as inside the service
 
 
 @pytest.mark.parametrize(
