@@ -73,6 +73,7 @@ def test_a_blocked_push_gives_up_after_the_replan_bound(paper_model):
     r = rollout(paper_model, target=TASK2, seed=0, scene=blocked)
     assert not r["success"]
     assert r["reason"] == "gave up after 8 re-plans (no progress)", r["reason"]
+    assert r["replans"] == 8  # the re-plans made
     assert r["steps"] < 600  # the re-plan bound stopped it, not the step bound
     assert r["plan"]["mode_sequence"] == [[0], [0, 1]]
     assert min(row[BOX] for row in r["trajectory"]) >= 0.74 - 1e-6
@@ -95,6 +96,7 @@ def test_an_object_moved_away_mid_push_makes_it_replan_and_still_succeed(paper_m
     ctl, r, obs = drive(paper_model, world, obs, p, disturb=disturb)
     assert len(pushes) >= 3, "the push never started"
     assert ctl.replans >= 1  # the hand pushed air: the planned mode was lost
+    assert r["replans"] == ctl.replans
     assert r["success"] and abs(obs.y_true[BOX] - 0.5) <= 0.01
     assert ctl.modes_seen[:3] == [[0], [0, 1], [0]]  # pushing, the box gone, ...
     assert ctl.modes_seen[-1] == [0, 1]  # ... and pushing again after the re-plan
@@ -119,7 +121,7 @@ def test_an_object_moved_past_its_target_makes_the_replan_refuse(paper_model):
     assert moved, "the disc never moved"
     assert not r["success"]
     assert r["reason"] == "re-plan refused: no push in the needed direction was ever observed", r["reason"]
-    assert ctl.replans == 1
+    assert r["replans"] == ctl.replans == 1  # the one that was refused
     assert obs.y_true[DISC] > 1.7 + 0.05  # left past the target: nothing was tried that cannot work
 
 
@@ -133,7 +135,7 @@ def test_replans_are_bounded_by_max_replans(paper_model):
     p = plan(paper_model, observation=obs.y, joints=obs.theta, target=TASK2)
     ctl, r, _ = drive(paper_model, world, obs, p, max_replans=2)
     assert not r["success"] and r["reason"] == "gave up after 2 re-plans (no progress)", r["reason"]
-    assert ctl.replans == 3  # the third was not attempted
+    assert r["replans"] == ctl.replans == 2  # the third was not attempted
 
 
 # ------------------------------------------------------------------------------------ planner

@@ -54,9 +54,9 @@ class Controller:
             self.sub = "target"
 
     def _replan(self, y, theta, why: str) -> dict | None:
-        self.replans += 1
-        if self.replans > self.max_replans:
+        if self.replans >= self.max_replans:  # ``replans`` counts the re-plans made, never more
             return {"done": True, "success": False, "reason": f"gave up after {self.max_replans} re-plans ({why})"}
+        self.replans += 1
         try:
             self.plan = make_plan(self.model, observation=y, joints=theta, target=self.plan.target)
         except UnreachableTargetError as exc:
@@ -84,6 +84,7 @@ class Controller:
             return {**out, "dtheta": [0.0] * len(theta), "done": True, "success": False,
                     "reason": f"target not reached within {self.max_steps} steps"}
         verdict = self._advance(y, theta, mode)
+        out["replans"] = self.replans  # a re-plan may have happened just now
         if verdict is not None:
             return {**out, "dtheta": [0.0] * len(theta), **verdict}
         dtheta = self._act(y, theta)
