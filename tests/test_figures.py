@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import struct
 
-import numpy as np
 import pytest
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
