@@ -189,8 +189,10 @@ def run_scene(task: dict) -> list[dict]:
         learn_error = None
     except Exception as exc:  # a learn that raises is a crash of every target of the scene
         model, learn_error = None, f"learn raised {type(exc).__name__}: {exc}"
+        learn_where = traceback.format_exc(limit=-4).strip().splitlines()[-9:]
     recs = [{"record": "scene", **head, "family": True, **info, "learn_s": _r(time.perf_counter() - t0),
              "learn_cpu_s": _r(time.process_time() - c0), "learn_error": learn_error,
+             **({"learn_where": learn_where} if learn_error else {}),
              "groups": model.groups if model is not None else None, "targets": len(targets)}]
     for t in targets:
         rec = {"record": "target", **head, **info, **t}
@@ -260,6 +262,8 @@ def _slices(rec: dict) -> list[str]:
     if rec["kind"] == "feasible":
         out.append("tool use" if rec["needs_tool"] else "no tool")
         out.append("far third" if rec["far"] else "near two thirds")
+    else:
+        out.append(f"infeasible: {rec['kind']}")
     return out
 
 
@@ -318,16 +322,18 @@ def _reason_class(reason: str | None) -> str:
 def markdown(summary: dict) -> str:
     order = ["all", "noise 0", "noise 0.001", "noise 0.002", "noise 0.003", "joints 2", "joints 3", "joints 4",
              "objects 1", "objects 2", "objects 3", "hand", "object", "tool use", "no tool", "far third",
-             "near two thirds"]
-    lines = ["| slice | feasible | success | % | false refusals | failed | infeasible | refused | wrong successes | crashes |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "near two thirds", "infeasible: rail_limit", "infeasible: push_chain", "infeasible: arm_reach"]
+    lines = ["| slice | feasible | success | % | false refusals | failed | infeasible | refused | not refused "
+             "| wrong successes | crashes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name in order:
         row = summary["slices"].get(name)
         if row is None:
             continue
         pct = "—" if row["success_pct"] is None else f"{row['success_pct']:g}"
         lines.append(f"| {name} | {row['feasible']} | {row['success']} | {pct} | {row['false_refusals']} | {row['failed']} | "
-                     f"{row['infeasible']} | {row['correct_refusals']} | {row['wrong_successes']} | {row['crashes']} |")
+                     f"{row['infeasible']} | {row['correct_refusals']} | {row['not_refused']} | {row['wrong_successes']} | "
+                     f"{row['crashes']} |")
     return "\n".join(lines)
 
 

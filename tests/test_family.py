@@ -200,3 +200,14 @@ def test_babbling_a_family_scene_pushes_the_first_object_about_as_often_as_on_th
         s = random_scene(seed)
         count = moved(s, s.observation_labels().index("object1.q"))
         assert count >= paper / 3, f"scene {seed}: object1 moved in {count} steps, the paper's box in {paper}"
+
+
+def test_the_checks_reject_a_scene_whose_first_object_is_out_of_reach():
+    """The independent checks above do fail on a scene that breaks a promise."""
+    data = random_scene(0).model_dump()
+    obj = data["objects"][0]
+    shift = sum(data["arm"]["links"])  # past anything the arm reaches
+    obj["initial"] = [v + shift for v in obj["initial"]] if isinstance(obj["initial"], list) else obj["initial"] + shift
+    obj["rail"]["limits"] = [v + shift for v in obj["rail"]["limits"]]
+    with pytest.raises(AssertionError, match="cannot push object1"):
+        _check_scene(parse_scene(data))

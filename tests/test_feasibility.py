@@ -118,7 +118,7 @@ def _chain(limits2=(0.5, 3.0)):
     rail = {"origin": [0.0, 0.0], "direction": [1.0, 0.0]}
     data["objects"] = [
         {"name": "a", "shape": {"kind": "box", "width": 0.2, "height": 0.2}, "rail": {**rail, "limits": [0.0, 3.0]}, "initial": 0.7},
-        {"name": "b", "shape": {"kind": "box", "width": 0.3, "height": 0.2}, "rail": {**rail, "limits": list(limits2)}, "initial": 1.0},
+        {"name": "b", "shape": {"kind": "box", "width": 0.3, "height": 0.4}, "rail": {**rail, "limits": list(limits2)}, "initial": 1.0},
         {"name": "c", "shape": {"kind": "disc", "radius": 0.1}, "rail": {**rail, "limits": [1.0, 3.0]}, "initial": 1.6},
     ]
     return parse_scene(data)
@@ -138,6 +138,10 @@ def test_push_chain_intervals_by_hand():
     assert iv_c.pusher_hi == 0
     assert a_max + 0.5 - 2 * Q_STEP <= iv_c.hi <= a_max + 0.5 + 1e-6
     assert f.interval(1, q0).pusher_hi == 0
+    # the 0.05 gap between a and the taller b is narrower than the hand: a cannot be pushed down
+    # by the hand itself, only by pushing b down onto it
+    assert not f.can_touch(0, q0, sign=-1) and f.can_touch(0, q0, sign=1)
+    assert f.interval(0, q0).pusher_lo == 1 and f.interval(0, q0).lo < 0.7 - 0.1
     # b's rail ends at 1.4: the chain stops there and takes c to 1.4 + 0.15 + 0.1 at most
     f2 = Feasibility(_chain(limits2=(0.5, 1.4)))
     iv_c = f2.interval(2, q0)

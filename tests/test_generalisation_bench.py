@@ -82,7 +82,8 @@ def test_summary_counts_and_slices():
     assert s["slices"]["noise 0.003"] == row and s["slices"]["far third"]["feasible"] == 3
     assert s["not_reached_by_reason"] == {"refused: target [#] is outside #": 2}
     assert s["learn"]["cpu_ratio_family_to_paper"] == 2.0
-    assert "| all | 3 | 1 | 33.3 | 2 | 0 | 3 | 1 | 1 | 1 |" in bench.markdown(s)
+    assert "| all | 3 | 1 | 33.3 | 2 | 0 | 3 | 1 | 0 | 1 | 1 |" in bench.markdown(s)
+    assert s["slices"]["infeasible: push_chain"]["wrong_successes"] == 1
     assert bench.parse_range("0-2,7") == [0, 1, 2, 7] and bench.parse_range("") == []
 
 
