@@ -8,11 +8,17 @@
 # non-root with no compiler inside.
 #
 #   docker/check.sh               build (reusing the base image if present) and check
-#   KEEP=1 docker/check.sh        leave the container running afterwards
+#   KEEP=1 docker/check.sh        leave the container running (and the images) afterwards
+#   KEEP_BASE=1 docker/check.sh   keep the base image in podman's storage for the next run
+#   MAX_IMAGE_MB=700              fail when the image is larger (docker/README.md has the breakdown)
+#
+# Afterwards the container, its volume, the image, the build stage's layers and the base image are
+# removed from podman's storage (vfs copies every layer: ~2 GB otherwise); the debootstrapped root
+# file system stays in $WORK as the cache of the next run.
 #   PLANSHIFT_CHECK_PORT=18080    host port (default: a free one)
 #
 # Needs root (or a working rootless podman).  Installs podman, buildah, debootstrap and runc from Debian
-# when missing (one apt-get update first).
+# when missing (one apt-get update first), and says so before it does.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$(pwd)
@@ -30,7 +36,7 @@ die() { log "FAIL: $*"; exit 1; }
 missing=()
 for tool in podman buildah debootstrap runc; do command -v "$tool" >/dev/null || missing+=("$tool"); done
 if ((${#missing[@]})); then
-    log "installing ${missing[*]} from Debian"
+    log "${missing[*]} not found: installing them (and uidmap) from Debian with apt-get, about 100 MB"
     export DEBIAN_FRONTEND=noninteractive
     apt-get update -qq
     apt-get install -y -qq podman buildah debootstrap runc uidmap >/dev/null
@@ -70,8 +76,10 @@ if ! "${PODMAN[@]}" image exists "$BASE"; then
             || { tail -20 "$WORK/debootstrap.log" >&2; die "debootstrap failed"; }
         rm -rf "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/*
     fi
-    log "podman import -> $BASE"
-    tar -C "$rootfs" -c . | "${PODMAN[@]}" import - "$BASE" >/dev/null
+    log "podman import -> $BASE (without docs, man pages, locales and apt's caches: the image never reads them)"
+    tar -C "$rootfs" -c --exclude=./usr/share/doc --exclude=./usr/share/man --exclude=./usr/share/info \
+        --exclude=./usr/share/locale --exclude='./var/cache/apt/*.bin' --exclude='./var/lib/apt/lists/*' . \
+        | "${PODMAN[@]}" import - "$BASE" >/dev/null
 fi
 
 # --- build -----------------------------------------------------------------------------------
@@ -83,9 +91,11 @@ build_start=$(date +%s)
     --ignorefile docker/Dockerfile.dockerignore \
     -f docker/Dockerfile -t "$IMAGE" . >"$WORK/build.log" 2>&1 \
     || { tail -40 "$WORK/build.log" >&2; die "podman build failed (log: $WORK/build.log)"; }
-# earlier check images this replaced (the build stage's layers stay: they are the dependency cache)
-"${PODMAN[@]}" image prune -f --filter dangling=true --filter label=org.opencontainers.image.title=planshift >/dev/null || true
-log "built in $(( $(date +%s) - build_start )) s; image size $("${PODMAN[@]}" image inspect "$IMAGE" --format '{{.Size}}') bytes"
+size=$("${PODMAN[@]}" image inspect "$IMAGE" --format '{{.Size}}')
+log "built in $(( $(date +%s) - build_start )) s; image size $((size / 1000000)) MB; layers:"
+"${PODMAN[@]}" history --format '{{.Size}}\t{{.CreatedBy}}' "$IMAGE" | cut -c1-110 | sed 's/^/[check]   /' >&2
+grep '^slim:' "$WORK/build.log" | sed 's/^/[check]   /' >&2 || true
+(( size <= ${MAX_IMAGE_MB:-700} * 1000000 )) || die "image is $((size / 1000000)) MB, more than ${MAX_IMAGE_MB:-700} MB"
 
 # --- static checks of the image ----------------------------------------------------------------
 user=$("${PODMAN[@]}" image inspect "$IMAGE" --format '{{.Config.User}}')
@@ -105,6 +115,13 @@ cleanup() {
     if [[ "${KEEP:-0}" != 1 ]]; then
         "${PODMAN[@]}" rm -f "$NAME" >/dev/null 2>&1 || true
         "${PODMAN[@]}" volume rm -f "$VOLUME" >/dev/null 2>&1 || true
+        "${PODMAN[@]}" rmi -f "$IMAGE" >/dev/null 2>&1 || true
+        # the layers of both stages (labelled in docker/Dockerfile; nothing else is touched), then the base
+        for label in org.opencontainers.image.title=planshift planshift.stage=build; do
+            "${PODMAN[@]}" image prune -a -f --filter "label=$label" >/dev/null 2>&1 || true
+        done
+        [[ "${KEEP_BASE:-0}" == 1 ]] || "${PODMAN[@]}" rmi "$BASE" >/dev/null 2>&1 || true
+        log "cleaned up: podman storage now $(du -sh "$("${PODMAN[@]}" info --format '{{.Store.GraphRoot}}')" 2>/dev/null | cut -f1)"
     else
         log "left running: $NAME on http://127.0.0.1:$PORT"
     fi
