@@ -59,7 +59,8 @@ Joints = Annotated[
 class Budget(_Strict):
     """Steps of each phase of the learning protocol; unset keys take the library's defaults."""
 
-    babble_steps: Annotated[int, Field(ge=100, le=1_000_000)] | None = Field(None, description="Phase 1: random babbling.")
+    # ge: planshift's Budget.LIMITS (mode discovery's warm-up needs 300 babbling steps)
+    babble_steps: Annotated[int, Field(ge=300, le=1_000_000)] | None = Field(None, description="Phase 1: random babbling.")
     explore2_steps: Annotated[int, Field(ge=0, le=1_000_000)] | None = Field(
         None, description="Phase 3: exploration of mode 2 with mode keeping."
     )

@@ -56,14 +56,21 @@ class Boundary:
         return self._fc
 
     # -- curves ---------------------------------------------------------------------------
-    def fit_curves(self, X: np.ndarray, d: np.ndarray, *, n_nodes: int = 9, min_points: int = 4) -> None:
-        """Fit z_ij(s) for every bin of the pushed group that holds enough mode-j data (III.21–III.24)."""
+    def fit_curves(self, X: np.ndarray, d: np.ndarray, *, n_nodes: int = 9, min_points: int = 4,
+                   progress=None) -> None:
+        """Fit z_ij(s) for every bin of the pushed group that holds enough mode-j data (III.21–III.24).
+
+        ``progress(fraction)``, if given, is told the share of bins done after each bin.
+        """
         nl = len(self.pusher_cols)
         if self.contact_x is None:
             self.contact_x = X[d < 0].copy()
         upper = X[:, nl:]
         labels = np.array([bin_label(u, self.bin_width) for u in upper])
-        for lab in sorted(set(labels[d < 0])):
+        todo = sorted(set(labels[d < 0]))
+        for k_bin, lab in enumerate(todo):
+            if progress is not None and k_bin:
+                progress(k_bin / len(todo))
             m = (labels == lab) & (d < 0)
             if m.sum() < min_points:
                 continue

@@ -54,26 +54,14 @@ def stdout_to_stderr():
         os.close(saved)
 
 
+_QUIET = {"on": False}
+
+
 def _say(text: str) -> None:
+    if _QUIET["on"]:
+        return
     sys.stderr.write(text + "\n")
     sys.stderr.flush()
-
-
-def _phase_printer(t0: float):
-    """Progress lines, one per learning phase, each with the time the previous one took."""
-    last = {"stage": None, "t": t0}
-
-    def report(stage: str, fraction: float) -> None:
-        if stage == last["stage"]:
-            return
-        now = time.perf_counter()
-        if last["stage"] is not None:
-            _say(f"  {last['stage']:<9} done in {now - last['t']:5.1f} s")
-        if stage != "done":
-            _say(f"[{fraction * 100:5.1f}%] learn: {stage} …")
-        last["stage"], last["t"] = stage, now
-
-    return report
 
 
 def _refused_result(model, target: dict[int, float], seed: int, reason: str, *, refused: bool) -> dict:
@@ -138,7 +126,7 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out_dir="out", seed: int = 0, *, model=None, budget=None) -> dict:
+def run_demo(out_dir="out", seed: int = 0, *, model=None, budget=None, quiet: bool = False) -> dict:
     """Learn on ``paper``, run Tasks 1–3, write the figures; return a JSON-able summary.
 
     Parameters
@@ -147,6 +135,7 @@ def run_demo(out_dir="out", seed: int = 0, *, model=None, budget=None) -> dict:
     seed : seed of learning and of the tasks' initial state.
     model : skip learning: a :class:`planshift.learning.model.Model` or a path to a saved one.
     budget : learning budget (see :func:`planshift.learning.protocol.learn`); default the paper's.
+    quiet : no progress bar, table or messages on stderr.
 
     Returns
     -------
@@ -155,17 +144,19 @@ def run_demo(out_dir="out", seed: int = 0, *, model=None, budget=None) -> dict:
     refusal reason) and ``figures`` (name -> path).
     """
     from planshift import figures
+    from planshift.cli.progress import LearnBar
     from planshift.learning.protocol import learn
     from planshift.learning.model import Model
 
+    _QUIET["on"] = quiet
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     model_path = None
     if model is None:
         _say(f"planshift demo: learning on the paper scene, seed {seed}")
-        with stdout_to_stderr():
-            model = learn("paper", seed=seed, budget=budget, progress=_phase_printer(t0))
+        with stdout_to_stderr(), LearnBar(quiet=quiet) as bar:
+            model = learn("paper", seed=seed, budget=budget, progress=bar)
         model_path = str(out / "model.npz")
         model.save(model_path)
         _say(f"  learned in {model.timings.get('total_s', time.perf_counter() - t0):.1f} s; model saved to {model_path}")

@@ -180,4 +180,7 @@ class Model:
             data = Path(path).read_bytes()
         except OSError as exc:
             raise ModelFormatError(f"cannot read model {path}: {exc.strerror}") from None
-        return cls.from_bytes(data)
+        try:
+            return cls.from_bytes(data)
+        except ModelFormatError as exc:
+            raise ModelFormatError(f"{path}: {exc}") from None

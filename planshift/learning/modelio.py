@@ -103,15 +103,22 @@ def loads(data: bytes) -> dict[str, Any]:
 
     Raises
     ------
-    ModelFormatError : not a model file, another version, truncated or tampered.
+    ModelFormatError : not a model file, another version, truncated or tampered.  The message
+        never passes on numpy's own (which suggests unpickling: a model never holds pickled data).
     """
+    if not data.startswith(b"PK\x03\x04"):  # an npz is a zip file: text, JSON, a bare .npy are not models
+        raise ModelFormatError("not a planshift model (not an .npz file; models are written by planshift learn --out)")
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise ModelFormatError(f"not a readable planshift model file (truncated or corrupt: {exc})") from None
+    except (zipfile.BadZipFile, EOFError):
+        raise ModelFormatError("not a readable planshift model (the .npz file is truncated or corrupt)") from None
+    except (OSError, ValueError, KeyError):
+        raise ModelFormatError("not a planshift model (the .npz holds arrays a model never has)") from None
     raw = arrays.pop("__meta__", None)
     if raw is None:
+        if {"theta", "y", "episode"} <= set(arrays):
+            raise ModelFormatError("not a planshift model but a babbling log: learn from it with planshift learn --log")
         raise ModelFormatError("not a planshift model file (no header)")
     try:
         header = json.loads(raw.tobytes().decode())

@@ -30,17 +30,34 @@ from planshift.boundary.svm.estimator import BoundarySVM
 from planshift.world.simulator import World
 
 MAX_STEPS = 100_000
+# Mode discovery forms the robot's group Y1 only after its warm-up of moving steps
+# (ModeDiscovery.warmup = 200, planshift/modes/discovery.py).  An episode's first step and
+# the steps in which the arm stands still at a joint limit do not count, so 200 babbling
+# steps never get there: 300 leave room for the paper scene's resets every 100 steps.
+MIN_BABBLE_STEPS = 300
 # Working-set cap of the boundary SVMs fitted during learning (see _fit).
 LEARN_MAX_POINTS = 1000
+
+# What each phase costs, measured on the paper scene with the default budget (learn seeds 0-2,
+# 2 cores): babbling and exploration per step, each fit as a whole (the SVMs are capped at
+# LEARN_MAX_POINTS points, so a fit hardly grows with the data).  progress() spreads its
+# fraction by these, so that it moves evenly in time rather than in phases.
+_COST_S = {"babble_step": 2.5e-4, "explore_step": 2.0e-3, "fit1": 4.0, "fit2": 7.0, "reach": 0.5}
 
 
 @dataclass(frozen=True)
 class Budget:
-    """Steps per phase (the paper: 3000 + 200 + 200)."""
+    """Steps per phase (the paper: 3000 + 200 + 200).
+
+    ``LIMITS`` holds the accepted range of each field (also what ``planshift learn --help`` lists).
+    """
 
     babble_steps: int = 3000
     explore2_steps: int = 200
     explore3_steps: int = 200
+
+    LIMITS = {"babble_steps": (MIN_BABBLE_STEPS, MAX_STEPS), "explore2_steps": (0, MAX_STEPS),
+              "explore3_steps": (0, MAX_STEPS)}
 
     @classmethod
     def parse(cls, b: "Budget | dict | None") -> "Budget":
@@ -52,87 +69,175 @@ class Budget:
             raise InvalidInputError("budget must be an object")
         unknown = set(b) - set(cls.__dataclass_fields__)
         if unknown:
-            raise InvalidInputError(f"unknown budget field(s): {', '.join(sorted(unknown))}")
+            raise InvalidInputError(f"unknown budget field(s): {', '.join(sorted(unknown))} "
+                                    f"(known: {', '.join(cls.__dataclass_fields__)})")
         out = cls(**b)
         for name in cls.__dataclass_fields__:
             v = getattr(out, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= MAX_STEPS:
-                raise InvalidInputError(f"budget.{name} must be an integer in [0, {MAX_STEPS}]")
-        if out.babble_steps < 100:
-            raise InvalidInputError("budget.babble_steps must be at least 100")
+            lo, hi = cls.LIMITS[name]
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise InvalidInputError(f"budget.{name} must be an integer in [{lo}, {hi}]")
         return out
 
 
-def learn(scene: "Scene | dict | str" = "paper", *, seed: int = 0, budget=None,
-          progress: Callable[[str, float], None] | None = None, settings: Settings | None = None) -> Model:
+class _Progress:
+    """progress(stage, fraction) over phases weighted by their cost; never goes backwards."""
+
+    def __init__(self, report, phases: list[tuple[str, float]]) -> None:
+        self.report, self.phases = report, phases
+        self.total = sum(w for _, w in phases) or 1.0
+        self.k, self.last = -1, 0.0
+
+    def start(self, k: int) -> Callable[[float], None]:
+        """Enter phase ``k``; returns the callback for the fraction done within it."""
+        self.k = k
+        base = sum(w for _, w in self.phases[:k])
+        stage, w = self.phases[k]
+
+        def within(f: float) -> None:
+            v = min(1.0, (base + w * min(max(float(f), 0.0), 1.0)) / self.total)
+            self.last = max(self.last, v)
+            self.report(stage, self.last)
+
+        within(0.0)
+        return within
+
+
+def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget=None,
+          progress: Callable[[str, float], None] | None = None, settings: Settings | None = None,
+          log=None, explore: bool = True) -> Model:
     """Run the Section IV protocol and return the learned model.
+
+    Parameters
+    ----------
+    scene : the scene (preset name, JSON path, dict or Scene).  With ``log`` and ``scene=None``
+        the scene recorded in the log is used.
+    seed : seeds every random choice.
+    budget : :class:`Budget` or a dict of its fields (``Budget.LIMITS`` gives their ranges).
+    progress : ``progress(stage, fraction)``; ``fraction`` rises monotonically from 0 to 1,
+        spread over the phases by their measured cost, and moves inside the fits (per
+        boundary, per sigma of the SVM search, per bin of the curves).
+    settings : discretisation and control settings.
+    log : a :class:`planshift.world.babble.Log` recorded earlier (``planshift babble --out``):
+        step 1 learns from it instead of babbling, and ``budget.babble_steps`` is ignored.
+    explore : run exploration steps 3 and 5 in the scene's DART world.  False: steps 1, 2 and
+        the reach database only, from the log's steps — what a log alone supports (no world to
+        act in); the model then knows only the pushes the log shows.
 
     Raises
     ------
-    InvalidInputError : a bad budget or seed.
+    InvalidInputError : a bad budget, seed or log.
     SceneError : a bad scene.
     PlanshiftError : learning found nothing to learn from (e.g. the hand never moved).
     """
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise InvalidInputError("seed must be a non-negative integer")
+    if scene is None:
+        if log is None or log.scene is None:
+            raise InvalidInputError("no scene: the log records none, so give one")
+        scene = log.scene
     scene = load_scene(scene)
     budget = Budget.parse(budget)
+    if log is not None:
+        _check_log(log, scene)
+    if not explore:
+        budget = Budget(babble_steps=budget.babble_steps, explore2_steps=0, explore3_steps=0)
     settings = settings or Settings()
-    report = progress or (lambda stage, fraction: None)
-    total = budget.babble_steps + budget.explore2_steps + budget.explore3_steps
+    from_log = log is not None
+    n_babble = len(log) if log is not None else budget.babble_steps
+    c = _COST_S
+    bar = _Progress(progress or (lambda stage, fraction: None), [
+        ("babble", c["babble_step"] * n_babble), ("fit", c["fit1"]),
+        ("explore2", c["explore_step"] * budget.explore2_steps), ("fit", c["fit2"] if explore else 0.0),
+        ("explore3", c["explore_step"] * budget.explore3_steps + c["reach"])])
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     rng = np.random.default_rng(seed)
-    world = World(scene)
+    world = World(scene) if explore else None
 
-    # 1. babbling
+    # 1. babbling (or the recorded log)
     t0 = time.perf_counter()
-    report("babble", 0.0)
-    log = babble(scene, budget.babble_steps, int(rng.integers(2**31)), world=world)
+    bar.start(0)
+    babble_seed = int(rng.integers(2**31))  # drawn either way: the later phases see the same stream
+    if log is None:
+        log = babble(scene, budget.babble_steps, babble_seed, world=world)
     disc = ModeDiscovery().fit(log)
     timings["babble_s"] = time.perf_counter() - t0
     if not disc.groups_:
-        raise PlanshiftError("babbling found no moving variable: nothing to learn")
+        raise PlanshiftError(_nothing_found(log, disc))
 
     # 2. mappings, boundaries, curves
     t0 = time.perf_counter()
-    report("fit", budget.babble_steps / total * 0.9)
-    model = _fit(scene, seed, settings, disc, None)
+    model = _fit(scene, seed, settings, disc, None, progress=bar.start(1))
     timings["fit1_s"] = time.perf_counter() - t0
+    keep2 = keep3 = None
+    if explore:
+        # 3. explore mode 2 with mode keeping
+        t0 = time.perf_counter()
+        bar.start(2)
+        ex = Explorer(world, model, disc, rng)
+        keep2 = ex.run(budget.explore2_steps, deepest=False)
+        timings["explore2_s"] = time.perf_counter() - t0
 
-    # 3. explore mode 2 with mode keeping
-    t0 = time.perf_counter()
-    report("explore2", budget.babble_steps / total)
-    ex = Explorer(world, model, disc, rng)
-    keep2 = ex.run(budget.explore2_steps, deepest=False)
-    timings["explore2_s"] = time.perf_counter() - t0
-
-    # 4. refit with the new data (boundary 2–3 appears if the disc moved)
-    t0 = time.perf_counter()
-    report("fit", (budget.babble_steps + budget.explore2_steps) / total)
-    model = _fit(scene, seed, settings, disc, model)
-    timings["fit2_s"] = time.perf_counter() - t0
+        # 4. refit with the new data (boundary 2–3 appears if the disc moved)
+        t0 = time.perf_counter()
+        model = _fit(scene, seed, settings, disc, model, progress=bar.start(3))
+        timings["fit2_s"] = time.perf_counter() - t0
 
     # 5. explore modes 2 and 3, then the reach database
     t0 = time.perf_counter()
-    report("explore3", (budget.babble_steps + budget.explore2_steps) / total)
-    ex = Explorer(world, model, disc, rng)
-    keep3 = ex.run(budget.explore3_steps, deepest=True)
-    model = _fit(scene, seed, settings, disc, model, refit_boundaries="new")
+    within = bar.start(4)
+    if explore:
+        ex = Explorer(world, model, disc, rng)
+        keep3 = ex.run(budget.explore3_steps, deepest=True)
+        within(0.8)
+        model = _fit(scene, seed, settings, disc, model, refit_boundaries="new")
     model.reach = _reach(model)
-    timings["explore3_s"] = time.perf_counter() - t0
+    timings["explore3_s" if explore else "reach_s"] = time.perf_counter() - t0
 
     timings["total_s"] = time.perf_counter() - t_start
     model.timings = {k: round(v, 3) for k, v in timings.items()}
     model.stats = {"mode_keeping": {"explore2": keep2, "explore3": keep3},
-                   "steps": {"babble": budget.babble_steps, "explore2": budget.explore2_steps,
-                             "explore3": budget.explore3_steps}}
-    report("done", 1.0)
+                   "steps": {"babble": n_babble, "explore2": budget.explore2_steps,
+                             "explore3": budget.explore3_steps},
+                   "source": ("log" if from_log else "babble") + (" + exploration" if explore else " only")}
+    if progress is not None:
+        progress("done", 1.0)
     return model
 
 
-def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refit_boundaries: "bool | str" = True) -> Model:
-    """Mappings and boundaries from everything the discovery has stored."""
+def _check_log(log, scene: Scene) -> None:
+    """A log must fit the scene the model is for: as many joints and observed variables."""
+    n, ell = scene.arm.n_joints, scene.n_observations
+    if log.theta.shape[1] != n or log.y.shape[1] != ell:
+        raise InvalidInputError(
+            f"the log has {log.theta.shape[1]} joints and {log.y.shape[1]} observed variables, "
+            f"the scene {scene.name!r} {n} and {ell}")
+    if log.labels and list(log.labels) != scene.observation_labels():
+        raise InvalidInputError("the log's observation order differs from the scene's "
+                                f"({', '.join(log.labels)} vs {', '.join(scene.observation_labels())})")
+
+
+def _nothing_found(log, disc: ModeDiscovery) -> str:
+    """Why discovery found no group: nothing moved, or too few moving steps for its warm-up."""
+    y, ep = np.asarray(log.y), np.asarray(log.episode)
+    same = ep[1:] == ep[:-1]
+    moving = int(np.count_nonzero(same & np.any(np.abs(np.diff(y, axis=0)) > disc.thresholds_, axis=1)))
+    if moving == 0:
+        return "babbling found no moving variable: nothing to learn"
+    return (f"babbling moved something in only {moving} of {len(y)} steps; mode discovery needs "
+            f"{disc.warmup} moving steps (its warm-up) before it forms the robot's group, "
+            f"so babble at least {MIN_BABBLE_STEPS} steps")
+
+
+def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refit_boundaries: "bool | str" = True,
+         progress: Callable[[float], None] | None = None) -> Model:
+    """Mappings and boundaries from everything the discovery has stored.
+
+    ``progress(fraction)``: the share done, each boundary weighted by its number of points
+    (the SVM's cost), 85 % of it the SVM and 15 % the curves (measured on the paper scene).
+    """
+    report = progress or (lambda f: None)
     groups = disc.groups_
     hand = groups[0]
     data = disc.all_data()
@@ -149,29 +254,43 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
             continue
         maps[h] = GroupMap().fit_steps(md["y_prev"][:, groups[p]], md["y"][:, groups[p]],
                                        md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
+    report(0.02)
     boundaries = dict(prev.boundaries) if prev is not None else {}
+    todo = []
     if refit_boundaries:
         for (lo, up), bd in disc.B_.items():
             if bd.n_upper < 5 or bd.n_lower < 5 or bd.pushed not in maps:
                 continue
             if refit_boundaries == "new" and (bd.pusher, bd.pushed) in boundaries:
                 continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
-            # The planner and mode keeping use F's shape near the contacts, which
-            # held-out accuracy does not measure: with the SVM's faster defaults
-            # (400 points, nearest-first subsampling) random disc targets
-            # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
-            # (bench/README.md), so learning keeps the validated working sets.
-            svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS,
-                              near_fraction=0.0).fit(bd.x, bd.d)
-            F = svm.decision_function(bd.x)
-            nl = len(groups[bd.pusher])
-            b = Boundary(lower=lo, upper=up, pusher=bd.pusher, pushed=bd.pushed,
-                         pusher_cols=list(bd.columns[:nl]), pushed_cols=list(bd.columns[nl:]), svm=svm,
-                         f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
-            md = disc.mode_data(up)
-            b.set_contacts(md["y_prev"], md["y"])
-            b.fit_curves(bd.x, bd.d, n_nodes=settings.n_nodes)
-            boundaries[(bd.pusher, bd.pushed)] = b
+            todo.append(((lo, up), bd))
+    weight = [float(len(bd.x)) for _, bd in todo]
+    total = sum(weight) or 1.0
+    done = 0.0
+    for ((lo, up), bd), w in zip(todo, weight):
+        def part(f, *, _base=done, _w=w, _off=0.0, _share=0.85):
+            report(0.02 + 0.98 * (_base + _w * (_off + _share * f)) / total)
+
+        # The planner and mode keeping use F's shape near the contacts, which
+        # held-out accuracy does not measure: with the SVM's faster defaults
+        # (400 points, nearest-first subsampling) random disc targets
+        # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
+        # (bench/README.md), so learning keeps the validated working sets.
+        svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS,
+                          near_fraction=0.0).fit(bd.x, bd.d, progress=part)
+        F = svm.decision_function(bd.x)
+        nl = len(groups[bd.pusher])
+        b = Boundary(lower=lo, upper=up, pusher=bd.pusher, pushed=bd.pushed,
+                     pusher_cols=list(bd.columns[:nl]), pushed_cols=list(bd.columns[nl:]), svm=svm,
+                     f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
+        md = disc.mode_data(up)
+        b.set_contacts(md["y_prev"], md["y"])
+        b.fit_curves(bd.x, bd.d, n_nodes=settings.n_nodes,
+                     progress=lambda f, _base=done, _w=w: report(0.02 + 0.98 * (_base + _w * (0.85 + 0.15 * f)) / total))
+        boundaries[(bd.pusher, bd.pushed)] = b
+        done += w
+        report(0.02 + 0.98 * done / total)
+    report(1.0)
     return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps,
                  boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}))
 

@@ -18,6 +18,8 @@ the mode detector needs (DESIGN point 3).
 """
 from __future__ import annotations
 
+import json
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,19 +31,37 @@ from planshift.world.simulator import World
 _MOVE_EPS = 1e-6  # ground-truth "moved": above the simulator's numerical jitter
 
 
+LOG_VERSION = 2
+
+
 @dataclass
 class Log:
-    """A babbling (or exploration) log.
+    """A babbling (or exploration) log, and its file format.
+
+    The file (``planshift babble --out log.npz``, read by ``planshift learn --log log.npz``) is a
+    NumPy ``.npz`` of plain arrays, loaded with ``allow_pickle=False``:
+
+    ============== ========= ===================================================================
+    array          shape     meaning
+    ============== ========= ===================================================================
+    theta          (N, n)    joint angles at step t [rad]
+    y              (N, ℓ)    observation at step t (the scene's order, with its noise)
+    u              (N, n)    joint displacement applied after step t (0 on an episode's last step)
+    episode        (N,)      integer episode index; a change is a reset, not a motion
+    calibration_y  (C, ℓ)    observations while the arm holds still (C ≥ 3): the noise level
+    moved          (N, ℓ)    optional, bool: ground truth "truly moved" (simulation only; tests)
+    labels         (ℓ,)      optional, str: ground-truth name of each observation index
+    scene          (bytes,)  optional, uint8: the scene as UTF-8 JSON (``planshift scene show``)
+    format_version ()        2 (1: written before ``scene`` was recorded)
+    ============== ========= ===================================================================
+
+    A real robot's log needs only ``theta``, ``y``, ``episode`` and ``calibration_y``; learning
+    never reads ``u``, ``moved`` or ``labels``.
 
     Attributes
     ----------
-    theta : (N, n) joint angles at step t.
-    y : (N, ℓ) observation at step t (scene order, with noise).
-    u : (N, n) action applied after observing step t (zeros on the last step of an episode).
-    episode : (N,) episode index; Δy across a change is a reset, not a motion.
-    calibration_y : (C, ℓ) observations while the arm holds still.
-    moved : (N, ℓ) ground truth: variable truly moved between t−1 and t (tests only).
-    labels : ground-truth label of each observation index (never given to the learner).
+    theta, y, u, episode, calibration_y, moved, labels : as in the table.
+    scene : the scene babbled in, when known (a dict as :func:`planshift.world.scene.parse_scene` takes).
     """
 
     theta: np.ndarray
@@ -51,6 +71,7 @@ class Log:
     calibration_y: np.ndarray
     moved: np.ndarray
     labels: list[str] = field(default_factory=list)
+    scene: dict | None = None
 
     def __len__(self) -> int:
         return len(self.y)
@@ -65,16 +86,79 @@ class Log:
         }
 
     def save(self, path) -> None:
-        """Write an npz (plain arrays, no pickle)."""
+        """Write the npz described in the class docstring (plain arrays, no pickle)."""
+        extra = {}
+        if self.scene is not None:
+            extra["scene"] = np.frombuffer(json.dumps(self.scene).encode(), dtype=np.uint8)
         np.savez_compressed(path, theta=self.theta, y=self.y, u=self.u, episode=self.episode,
                             calibration_y=self.calibration_y, moved=self.moved,
-                            labels=np.array(self.labels, dtype="U32"), format_version=np.array(1))
+                            labels=np.array(self.labels, dtype="U32"), format_version=np.array(LOG_VERSION),
+                            **extra)
 
     @classmethod
     def load(cls, path) -> "Log":
-        with np.load(path, allow_pickle=False) as z:
-            return cls(theta=z["theta"], y=z["y"], u=z["u"], episode=z["episode"],
-                       calibration_y=z["calibration_y"], moved=z["moved"], labels=[str(s) for s in z["labels"]])
+        """Read a log file, checking every array.
+
+        Raises
+        ------
+        InvalidInputError : the file cannot be read, is not an npz of a babbling log, or an array is
+            missing, of the wrong shape or not finite (one sentence naming the file and the array).
+        """
+        name = str(path)
+        try:
+            with open(path, "rb") as f:
+                head = f.read(4)
+        except OSError as exc:
+            raise InvalidInputError(f"cannot read the log {name}: {exc.strerror}") from None
+        if head != b"PK\x03\x04":  # an npz is a zip file; anything else is not a log
+            raise InvalidInputError(f"{name} is not a planshift babbling log (not an .npz file)")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+            raise InvalidInputError(f"{name} is not a readable babbling log (damaged, or holds object arrays)") from None
+        if "__meta__" in arrays:
+            raise InvalidInputError(f"{name} is a planshift model, not a babbling log")
+        return cls.from_arrays(arrays, name=name)
+
+    @classmethod
+    def from_arrays(cls, a: dict, *, name: str = "the log") -> "Log":
+        """A log from its arrays (as in the file), validated; see :meth:`load`."""
+        for k in ("theta", "y", "episode", "calibration_y"):
+            if k not in a:
+                raise InvalidInputError(f"{name} is not a babbling log: it has no array {k!r}")
+
+        def floats(k, ndim):
+            v = np.asarray(a[k])
+            if v.dtype.kind not in "fiu" or v.ndim != ndim:
+                raise InvalidInputError(f"{name}: {k} must be a {ndim}-D array of numbers")
+            v = v.astype(float)
+            if not np.all(np.isfinite(v)):
+                raise InvalidInputError(f"{name}: {k} must be finite (no NaN or infinity)")
+            return v
+
+        theta, y, cal = floats("theta", 2), floats("y", 2), floats("calibration_y", 2)
+        n_steps, ell = y.shape
+        episode = np.asarray(a["episode"])
+        if episode.dtype.kind not in "iu" or episode.shape != (n_steps,):
+            raise InvalidInputError(f"{name}: episode must be {n_steps} integers, one per row of y")
+        if len(theta) != n_steps:
+            raise InvalidInputError(f"{name}: theta has {len(theta)} rows but y has {n_steps}")
+        if cal.shape[1] != ell or len(cal) < 3:
+            raise InvalidInputError(f"{name}: calibration_y must have at least 3 rows of {ell} values")
+        u = floats("u", 2) if "u" in a else np.zeros_like(theta)
+        moved = np.asarray(a["moved"], bool) if "moved" in a else np.zeros((n_steps, ell), bool)
+        if u.shape != theta.shape or moved.shape != (n_steps, ell):
+            raise InvalidInputError(f"{name}: u must be shaped like theta and moved like y")
+        labels = [str(s) for s in a["labels"]] if "labels" in a else []
+        scene = None
+        if "scene" in a:
+            try:
+                scene = json.loads(np.asarray(a["scene"], np.uint8).tobytes().decode())
+            except (UnicodeDecodeError, json.JSONDecodeError, ValueError):
+                raise InvalidInputError(f"{name}: its scene is not valid JSON") from None
+        return cls(theta=theta, y=y, u=u, episode=episode.astype(np.int64), calibration_y=cal, moved=moved,
+                   labels=labels, scene=scene)
 
 
 @dataclass(frozen=True)
@@ -142,7 +226,7 @@ def babble(scene: "Scene | dict | str", steps: int = 3000, seed: int = 0, *,
         u[t] = du
         obs = world.step(du)
     return Log(theta=theta, y=y, u=u, episode=episode, calibration_y=calib, moved=moved,
-               labels=scene.observation_labels())
+               labels=scene.observation_labels(), scene=scene.model_dump())
 
 
 def _object_options(scene: Scene, rng: np.random.Generator) -> dict:

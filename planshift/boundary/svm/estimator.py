@@ -250,7 +250,7 @@ class BoundarySVM:
                 "max_iter": int(self.max_iter), "polish": bool(self.polish)}
 
     # --------------------------------------------------------------------- fit
-    def fit(self, X, d) -> "BoundarySVM":
+    def fit(self, X, d, *, progress=None) -> "BoundarySVM":
         """Learn F from B_ij.
 
         Parameters
@@ -258,6 +258,8 @@ class BoundarySVM:
         X : (n, p) array
             Feature vectors a_k (concatenated observation groups).
         d : (n,) array of +1 (mode i, lower) / -1 (mode j)
+        progress : callable(fraction) or None
+            Told the fraction done after each sigma of the search and after the final fit.
 
         Returns
         -------
@@ -295,12 +297,14 @@ class BoundarySVM:
             nu_grid=self.nu_grid, class_weight=self.class_weight, cv_folds=int(self.cv_folds),
             validation_fraction=float(self.validation_fraction), max_points=max_points,
             bias_scale=float(self.bias_scale), solver_options=self._solver_options(), rng=rng,
-            near_fraction=float(self.near_fraction))
+            near_fraction=float(self.near_fraction), progress=progress)
         c = class_weights(y, self.class_weight)
         fit = fit_dual_path(S, y, c, selection.sigma, [selection.nu], max_points=max_points,
                             rng=rng, bias_scale=float(self.bias_scale),
                             solver_options=self._solver_options(),
                             near_fraction=float(self.near_fraction))[0]
+        if progress is not None:
+            progress(1.0)
         self.scaler_ = scaler
         self.sigma_ = float(selection.sigma)
         self.nu_ = float(selection.nu)

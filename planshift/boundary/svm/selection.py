@@ -115,7 +115,7 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                            cv_folds: int = 1, validation_fraction: float = 0.25,
                            max_points=None, bias_scale: float = 1.0, solver_options=None,
                            rng: np.random.Generator,
-                           near_fraction: float = NEAR_FRACTION) -> Selection:
+                           near_fraction: float = NEAR_FRACTION, progress=None) -> Selection:
     """Pick (sigma, nu) by held-out balanced accuracy (see the module docstring).
 
     With ``cv_folds`` = 1 (default) one stratified ``validation_fraction``
@@ -137,6 +137,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
     validation_fraction : float in (0, 1), for ``cv_folds`` = 1
     max_points, bias_scale, solver_options, near_fraction : as for the final fit
     rng : numpy Generator
+    progress : callable(fraction) or None; told after each sigma, where the final fit (one more
+        "sigma") is the rest
 
     Returns
     -------
@@ -177,7 +179,9 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
     n_va = {c: int(np.sum(d[held] == c)) for c in (1, -1)}
     seed = int(rng.integers(2**63 - 1))
     rows, last_error = [], None
-    for s in sigmas:
+    for i_s, s in enumerate(sigmas):
+        if progress is not None and i_s:
+            progress(i_s / (len(sigmas) + 1))
         oof = np.zeros((len(nus), len(d)))  # out-of-fold margins d_k F(a_k)
         n_sup = np.zeros(len(nus), dtype=int)
         try:
@@ -206,6 +210,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
             hinge = float(np.sum(c_va * np.maximum(0.0, 1.0 - m) ** 2) / np.sum(c_va))
             rows.append({"sigma": s, "nu": v, "bacc": bacc, "se": se, "hinge": hinge,
                          "n_support": int(round(n_sup[j] / max(k, 1)))})
+    if progress is not None:
+        progress(len(sigmas) / (len(sigmas) + 1))
     scored = [r for r in rows if "bacc" in r]
     if not scored:
         raise last_error
