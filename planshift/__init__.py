@@ -51,6 +51,7 @@ _LAZY = {
     "nodes_png": "planshift.figures",
     "trajectory_png": "planshift.figures",
     "overview_png": "planshift.figures",
+    "replay_html": "planshift.figures.replay",
 }
 
 __all__ = sorted([

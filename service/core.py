@@ -371,6 +371,16 @@ class Core:
             self._rollouts.release()
         return st.finite_json(dict(result))
 
+    def rollout_html(self, model_id: str, target: dict[str, float], seed: int, max_steps: int | None) -> str:
+        """The rollout as its HTML replay page (planshift.replay_html)."""
+        result = self.rollout(model_id, target, seed, max_steps)
+        from planshift import replay_html
+
+        model = self.load_model(self.ready_model_row(model_id))
+        what = ", ".join(f"y[{k}] = {v:g}" for k, v in sorted(target.items(), key=lambda kv: int(kv[0])))
+        with self._library_lock:
+            return replay_html(model, result, title=f"model {model_id}: rollout to {what} (seed {seed})")
+
     def figure(self, model_id: str, name: str) -> bytes:
         row = self.ready_model_row(model_id)
         key = (row.sha256, name)

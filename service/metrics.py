@@ -9,7 +9,8 @@ Exposed at ``GET /metrics``:
 * ``planshift_runner_jobs`` gauge by ``slot`` (``running``/``queued``) and the runner's limits.
 
 :class:`RequestMiddleware` (pure ASGI) gives each request an ``X-Request-ID``, times it, records the
-histogram and writes one structured access-log line.
+histogram and writes one structured access-log line (at DEBUG for a successful poll of a job or a health
+route, ``POLLED_ROUTES``; at INFO otherwise).
 """
 from __future__ import annotations
 
@@ -28,6 +29,9 @@ access_log = logging.getLogger("planshift.service.access")
 BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+# Routes clients poll: a successful GET of one is logged at DEBUG, not INFO -- a learn job polled every
+# second wrote ~100 identical lines; its state changes are logged by the job runner (service/core.py).
+POLLED_ROUTES = frozenset({"/v1/jobs/{job_id}", "/healthz", "/readyz", "/metrics"})
 
 
 def _escape(value: str) -> str:
@@ -136,7 +140,9 @@ class RequestMiddleware:
             route = scope.get("route")
             template = getattr(route, "path", None) or "<unmatched>"
             self.metrics.request_duration.observe(elapsed, scope["method"], template, str(status[0]))
-            access_log.info(
+            polled = scope["method"] in ("GET", "HEAD") and status[0] < 400 and template in POLLED_ROUTES
+            access_log.log(
+                logging.DEBUG if polled else logging.INFO,
                 "request",
                 extra={
                     "request_id": rid,

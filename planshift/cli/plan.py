@@ -82,7 +82,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from planshift.figures.replay import replay_html
 
         with open(args.html, "w", encoding="utf-8") as f:
-            f.write(replay_html(model, r, title=f"planshift run: target {args.target} (seed {args.seed})"))
+            what = ", ".join(f"y[{k}] = {v:g}" for k, v in sorted(target.items()))
+            f.write(replay_html(model, r, title=f"planshift run: target {what} (seed {args.seed})"))
         sys.stderr.write(f"planshift: replay written to {args.html}\n")
     if not args.trajectory:
         for key in ("trajectory", "joint_trajectory", "mode_trajectory"):

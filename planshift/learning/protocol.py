@@ -149,7 +149,7 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
     bar = _Progress(progress or (lambda stage, fraction: None), [
         ("babble", c["babble_step"] * n_babble), ("fit", c["fit1"]),
         ("explore2", c["explore_step"] * budget.explore2_steps), ("fit", c["fit2"] if explore else 0.0),
-        ("explore3", c["explore_step"] * budget.explore3_steps + c["reach"])])
+        ("explore3" if explore else "reach", c["explore_step"] * budget.explore3_steps + c["reach"])])
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     rng = np.random.default_rng(seed)

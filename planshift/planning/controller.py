@@ -198,7 +198,10 @@ def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> di
     """Plan and execute in the DART world from the scene's initial state drawn with ``seed``.
 
     Returns the result of ``planshift run``: success, final_error, steps, mode_sequence,
-    replans, the plan, and the trajectory of observations.
+    replans, the plan, the trajectory of (true) observations, and per step the joint angles
+    (``joint_trajectory``) and the mode the controller classified (``mode_trajectory``: the
+    groups that moved into that step, None for the start and still steps) — what the HTML replay
+    (:func:`planshift.figures.replay.replay_html`) animates.
 
     Raises
     ------
@@ -212,14 +215,19 @@ def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> di
     ctl = Controller(model, p, max_steps=max_steps)
     perm = np.array(world.scene.observation.permutation or list(range(world.scene.n_observations)))
     traj = [obs.y_true[perm].tolist()]
+    joints = [obs.theta.tolist()]
+    modes: list = [None]
     result = None
     while True:
         r = ctl.step(obs.y, obs.theta)
+        if len(modes) < len(traj):  # the mode of the step that led to the current observation
+            modes.append(r.get("mode"))
         if r["done"]:
             result = r
             break
         obs = world.step(r["dtheta"])
         traj.append(obs.y_true[perm].tolist())
+        joints.append(obs.theta.tolist())
     y_true = obs.y_true[perm]
     err = float(max(abs(y_true[i] - v) for i, v in ctl.plan.target.items()))
     return {
@@ -232,4 +240,6 @@ def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> di
         "reason": result.get("reason"),
         "plan": p.to_dict(),
         "trajectory": traj,
+        "joint_trajectory": joints,
+        "mode_trajectory": modes,
     }

@@ -100,12 +100,15 @@ def plan(model, *, observation, joints, target) -> Plan:
     owners = {model.group_of(i) for i in idx}
     if None in owners:
         never = [i for i in idx if model.group_of(i) is None]
-        raise UnreachableTargetError(f"observation variable(s) {never} never moved during learning, so nothing is known to move them")
+        raise UnreachableTargetError(f"{_names(never)} never moved during learning, so nothing is known to move "
+                                     + ("it" if len(never) == 1 else "them"))
     if len(owners) != 1:
-        raise UnreachableTargetError(f"indices {idx} belong to different groups {sorted(owners)}; a target must be one group")
+        raise UnreachableTargetError(f"{_names(idx)} belong to different groups ({', '.join(map(str, sorted(owners)))}); "
+                                     "a target must be one group")
     group = owners.pop()
     if sorted(model.groups[group]) != idx:
-        raise UnreachableTargetError(f"indices {idx} are only part of group {model.groups[group]}; give a value for each of its variables")
+        raise UnreachableTargetError(f"{_names(idx)} {'is' if len(idx) == 1 else 'are'} only part of group {group} "
+                                     f"({_names(model.groups[group])}); give a value for each of its variables")
     chain = model.chain(group)
     tau = tuple(model.tip_mode(g) for g in chain)
     if None in tau or tau not in model.reach.transitions:
@@ -123,8 +126,7 @@ def plan(model, *, observation, joints, target) -> Plan:
         if best is None or score < best[0]:
             best = (score, g, dist)
     if best is None:
-        raise UnreachableTargetError(
-            f"target {_fmt(goal)} for group {group} lies outside every reachable region estimated during exploration")
+        raise UnreachableTargetError(unreachable_reason(model, tau, group, goal))
     (off, _), g, dist = best
     t1 = time.perf_counter()
     via, predicted = _via_points(model, y, chain, g, goal)
@@ -137,6 +139,67 @@ def plan(model, *, observation, joints, target) -> Plan:
 
 def _fmt(v) -> str:
     return "[" + ", ".join(f"{x:.3g}" for x in np.ravel(v)) + "]"
+
+
+def _names(idx) -> str:
+    """Observation indices as people read them: ``y[3]``, ``y[0] and y[1]``."""
+    names = [f"y[{int(i)}]" for i in idx]
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def _target_text(cols, goal) -> str:
+    """``y[3] = 3.000`` or ``(y[0], y[1]) = (3.000, 3.000)``: a value, never a bare list."""
+    if len(cols) == 1:
+        return f"y[{cols[0]}] = {float(goal[0]):.3f}"
+    return "(" + ", ".join(f"y[{c}]" for c in cols) + ") = (" + ", ".join(f"{float(v):.3f}" for v in goal) + ")"
+
+
+def _rail_of(scene, col: int):
+    """(object name, lo, hi) of the rail whose position is observed at ``col``, or None.
+
+    The scene states its rails' limits (they are input, like the arm's lengths); the learner never
+    uses them, but a target beyond one is impossible whatever was learned, and the reason says so.
+    """
+    label = scene.observation_labels()[col]
+    name, _, var = label.partition(".")
+    for obj in scene.objects:
+        if obj.name == name and var == "q":
+            return obj.name, float(obj.rail.limits[0]), float(obj.rail.limits[1])
+    return None
+
+
+def unreachable_reason(model, tau, group: int, goal) -> str:
+    """Why no reachable region (III.30) of ``tau`` holds ``goal``, in one sentence with the values.
+
+    A rail limit of the scene first; then, for a one-dimensional group, where pushing took it during
+    learning (the target lies behind it); otherwise the nearest point reached and its distance.
+    """
+    cols = list(model.groups[group])
+    goal = np.asarray(goal, float).reshape(-1)
+    what = _target_text(cols, goal)
+    who = f"group {group}" + (" (the robot)" if model.pusher_of(group) is None else "")
+    for c, v in zip(cols, goal):
+        rail = _rail_of(model.scene, c)
+        if rail is not None and not rail[1] <= v <= rail[2]:
+            return (f"target {what} is beyond the end of {rail[0]}'s rail, which runs from {rail[1]:g} to "
+                    f"{rail[2]:g}: nothing can move it there")
+    cells = [pts for _, pts in model.reach.cells_of(tau)]
+    if not cells:
+        return f"target {what}: {who} was never moved by the mode sequence {list(tau)} during learning"
+    pts = np.vstack(cells)
+    d = np.linalg.norm(pts - goal, axis=1)
+    near = pts[int(np.argmin(d))]
+    r = model.reach.radius[group]
+    if len(cols) == 1:
+        lo, hi = float(pts.min()), float(pts.max())
+        if goal[0] > hi + r or goal[0] < lo - r:
+            how = "pushing" if model.pusher_of(group) is not None else "moving"
+            return (f"target {what} lies behind where {how} can take {who}: during learning it was moved only "
+                    f"between {lo:.3f} and {hi:.3f}, so the nearest reachable value is {float(near[0]):.3f}")
+        return (f"target {what} lies in a gap of where {who} was moved during learning: the nearest value "
+                f"reached is {float(near[0]):.3f}, more than the reach radius {r:g} away")
+    return (f"target {what} is outside every region {who} reached during learning: the nearest point reached is "
+            f"({', '.join(f'{x:.3f}' for x in near)}), {float(d.min()):.3f} away")
 
 
 def _via_points(model, y, chain, g, goal):
@@ -166,7 +229,9 @@ def _via_points(model, y, chain, g, goal):
     via, predicted = [], []
     for k, (pusher, pushed) in enumerate(links):
         point, info = points[k]
-        start = y[model.groups[pusher]] if k == 0 else points[k - 1][0] * 0 + y[model.groups[pusher]]
+        # each mode moves its tip group from where it is now (a via point is the *pusher's* point,
+        # of another group and dimension: it is not where the next group starts)
+        start = y[model.groups[pusher]]
         via.append({"boundary": [pusher, pushed], "point": point.tolist(), **info})
         predicted.append({"mode": model.mode_groups(model.tip_mode(pusher)), "group": pusher,
                           "from": start.tolist(), "to": point.tolist(),
