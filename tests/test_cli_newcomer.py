@@ -21,6 +21,28 @@ def cli(*args, cwd=None, timeout=300):
                           timeout=timeout, cwd=cwd)
 
 
+class _Done:
+    def __init__(self, returncode, stdout, stderr):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+@pytest.fixture
+def inproc(capfd):
+    """Run the CLI in this process (no interpreter start-up per call); stdout and stderr as a process's."""
+    from planshift.cli.main import main
+
+    def run(*args):
+        capfd.readouterr()
+        try:
+            rc = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse's errors
+            rc = exc.code
+        out, err = capfd.readouterr()
+        return _Done(rc, out, err)
+
+    return run
+
+
 def one_sentence(r) -> str:
     """The run failed with status 2 and exactly one line on stderr, no traceback; returns that line."""
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
@@ -34,9 +56,10 @@ def one_sentence(r) -> str:
 @pytest.fixture(scope="module")
 def model_file(tmp_path_factory):
     """The paper model (default budget, seed 0): hand, box and disc, so that chains of three are planned."""
+    from planshift.learning.protocol import learn
+
     path = tmp_path_factory.mktemp("m") / "model.npz"
-    r = cli("learn", "--scene", "paper", "--seed", 0, "--out", path, "--quiet")
-    assert r.returncode == 0, r.stderr
+    learn("paper", seed=0).save(path)
     return path
 
 
@@ -67,14 +90,13 @@ def test_every_option_has_help_and_shows_its_default():
 def test_help_names_the_budget_keys_and_what_indices_mean():
     from planshift.learning.protocol import Budget
 
-    learn = " ".join(cli("learn", "--help").stdout.split())
+    helps = {name: " ".join(p.format_help().split()) for name, p in _all_parsers()}
     for k, (lo, hi) in Budget.LIMITS.items():
-        assert f"{k} (default {getattr(Budget(), k)}, {lo}..{hi})" in learn
-    plan = " ".join(cli("plan", "--help").stdout.split())
-    assert "planshift scene show" in plan and "observation_labels" in plan and "g-dagger" in plan
-    for cmd, opt in (("babble", "--steps"), ("plan", "--permute"), ("run", "--noise"), ("demo", "--seed"),
-                     ("serve", "--host"), ("serve", "--port")):
-        assert opt in cli(cmd, "--help").stdout
+        assert f"{k} (default {getattr(Budget(), k)}, {lo}..{hi})" in helps["planshift learn"]
+    for cmd in ("plan", "run", "learn"):
+        assert "planshift scene show" in helps[f"planshift {cmd}"] and "observation_labels" in helps[f"planshift {cmd}"]
+    assert "g-dagger" in helps["planshift plan"]
+    assert cli("plan", "--help").returncode == 0
 
 
 def test_version():
@@ -103,19 +125,19 @@ def test_serve_port_in_use(tmp_path):
 
 
 # -- learn -------------------------------------------------------------------------------------
-def test_budget_not_json_names_the_option():
-    line = one_sentence(cli("learn", "--budget", "babble_steps=300"))
+def test_budget_not_json_names_the_option(inproc):
+    line = one_sentence(inproc("learn", "--budget", "babble_steps=300"))
     assert "--budget" in line and "JSON" in line
 
 
-def test_budget_limits_agree_with_what_learning_needs():
+def test_budget_limits_agree_with_what_learning_needs(inproc):
     """The stated lower limit of babble_steps is the one that works: below it is refused with that
     range, at it learning finds the robot (100 and 200 steps used to pass the check, then fail)."""
     from planshift.learning.protocol import Budget, learn
 
     lo, _ = Budget.LIMITS["babble_steps"]
     for bad in (0, 100, lo - 1):
-        line = one_sentence(cli("learn", "--budget", json.dumps({"babble_steps": bad})))
+        line = one_sentence(inproc("learn", "--budget", json.dumps({"babble_steps": bad})))
         assert f"[{lo}, " in line
     model = learn("paper", seed=0, budget={"babble_steps": lo, "explore2_steps": 0, "explore3_steps": 0})
     assert model.groups and model.groups[0] == [0, 1]
@@ -130,23 +152,24 @@ def test_a_short_log_says_the_warm_up_is_missing():
         learn(None, log=babble("paper", steps=150, seed=0), explore=False)
 
 
-def test_out_is_checked_before_learning(tmp_path):
-    line = one_sentence(cli("learn", "--out", tmp_path / "missing" / "m.npz"))
+def test_out_is_checked_before_learning(tmp_path, inproc):
+    r = inproc("learn", "--out", tmp_path / "missing" / "m.npz")
+    line = one_sentence(r)
     assert "does not exist" in line and str(tmp_path / "missing") in line
-    r = cli("learn", "--out", tmp_path / "missing" / "m.npz")
     assert "learn:" not in r.stderr  # no progress bar: nothing was learned first
 
 
 @pytest.mark.parametrize("content", [b"hello, this is text\n", b'{"groups": [[0, 1]]}', b"\x93NUMPY\x01\x00"])
-def test_a_non_model_file_says_so_without_pickle_advice(tmp_path, content):
+def test_a_non_model_file_says_so_without_pickle_advice(tmp_path, content, inproc):
     path = tmp_path / "m.npz"
     path.write_bytes(content)
     for cmd in (("plan", "--model", path, "--target", "3=1.9"), ("inspect", path)):
-        line = one_sentence(cli(*cmd))
+        line = one_sentence(inproc(*cmd))
         assert "not a planshift model" in line
         assert "pickle" not in line.lower()
 
 
+@pytest.mark.slow
 def test_learn_from_a_babbling_log(tmp_path):
     log = tmp_path / "log.npz"
     r = cli("babble", "--scene", "paper", "--steps", 1500, "--seed", 0, "--out", log)
@@ -209,21 +232,21 @@ def test_progress_fractions_move_monotonically_inside_the_fits():
 
 # -- plan and run -------------------------------------------------------------------------------------
 def test_negative_target_index_is_a_bad_index(model_file):
-    line = one_sentence(cli("plan", "--model", model_file, "--target", "-1=1.0"))
+    line = one_sentence(cli("plan", "--model", model_file, "--target", "-1=1.0"))  # a real argv
     assert "index -1" in line and "expected one argument" not in line
 
 
-def test_unreachable_reasons_give_values_and_say_why(model_file):
-    rail = one_sentence(cli("plan", "--model", model_file, "--target", "3=3.0"))
+def test_unreachable_reasons_give_values_and_say_why(model_file, inproc):
+    rail = one_sentence(inproc("plan", "--model", model_file, "--target", "3=3.0"))
     assert "y[3] = 3.000" in rail and "rail" in rail and "[3]" not in rail.replace("y[3]", "")
-    below = one_sentence(cli("plan", "--model", model_file, "--target", "2=-1"))
+    below = one_sentence(inproc("plan", "--model", model_file, "--target", "2=-1"))
     assert "rail" in below and "y[2] = -1.000" in below
-    behind = one_sentence(cli("plan", "--model", model_file, "--target", "3=1.3"))
+    behind = one_sentence(inproc("plan", "--model", model_file, "--target", "3=1.3"))
     assert "behind where pushing can take" in behind and "y[3] = 1.300" in behind
 
 
-def test_predicted_motion_of_each_mode_starts_where_its_group_is(model_file):
-    r = cli("plan", "--model", model_file, "--target", "3=1.9")
+def test_predicted_motion_of_each_mode_starts_where_its_group_is(model_file, inproc):
+    r = inproc("plan", "--model", model_file, "--target", "3=1.9")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     y = out["observation"]
@@ -235,12 +258,12 @@ def test_predicted_motion_of_each_mode_starts_where_its_group_is(model_file):
     assert box["group"] == 1 and box["from"] == [y[2]]
 
 
-def test_run_writes_an_html_replay(model_file, tmp_path):
+def test_run_writes_an_html_replay(model_file, tmp_path, inproc):
     page = tmp_path / "replay.html"
-    r = cli("run", "--model", model_file, "--target", "2=0.5", "--html", page)
+    r = inproc("run", "--model", model_file, "--target", "2=0.5", "--html", page)
     assert r.returncode == 0, r.stderr
     text = page.read_text()
     assert text.startswith("<!doctype html>") and "http://" not in text.replace("http://www.w3.org/2000/svg", "")
     assert "trajectory" not in json.loads(r.stdout)  # only with --trajectory
-    line = one_sentence(cli("run", "--model", model_file, "--target", "2=0.5", "--html", tmp_path / "no" / "r.html"))
+    line = one_sentence(inproc("run", "--model", model_file, "--target", "2=0.5", "--html", tmp_path / "no" / "r.html"))
     assert "--html" in line

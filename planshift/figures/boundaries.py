@@ -29,7 +29,6 @@ from planshift.figures.common import (  # noqa: E402
     _labels,
     _message_panel,
     _object_centre,
-    _object_name,
     _object_of_column,
     _png,
     hand_boundary,
@@ -37,13 +36,14 @@ from planshift.figures.common import (  # noqa: E402
 )
 
 
-def _bin_title(model, b, lab: str, requested: str | None) -> str:
+def _bin_title(model, b, lab: str, requested: str | None, need: str = "curves") -> str:
     w = b.bin_width
     c = float(bin_centre(lab, w)[0])
     name = _labels(model)[b.pushed_cols[0]]
     t = f"{c - w / 2:.2f} ≤ {name} < {c + w / 2:.2f}"
     if requested is not None:
-        t += f"\n(nearest learned bin to {float(bin_centre(requested, w)[0]):.2f})"
+        why = "no curve was fitted there" if lab in b.curves and need == "curves" else "no data there"
+        t += f"\nthe learned bin nearest to {name} = {float(bin_centre(requested, w)[0]):.2f}: {why}"
     return t
 
 
@@ -125,7 +125,8 @@ def _boundary_panel(ax, model, b, data, lab: str, requested, *, legend: bool, ma
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
     ax.set_aspect("equal")
-    ax.set_title(_bin_title(model, b, lab, requested) + f"\n{n1} mode-1 and {len(m2)} mode-2 samples", fontsize=10)
+    ax.set_title(_bin_title(model, b, lab, requested, "data") + f"\n{n1} mode-1 and {len(m2)} mode-2 samples",
+                 fontsize=10)
     _hand_axes(ax, model, b)
 
 
@@ -147,7 +148,7 @@ def boundaries_png(model, bins=None, path=None) -> bytes:
     path : also write the PNG there.
     """
     b, data = hand_boundary(model)
-    chosen = pick_bins(model, b, data, bins) if b is not None else []
+    chosen = pick_bins(model, b, data, bins, need="data") if b is not None else []  # F is defined in every bin
     ncol = max(1, len(chosen))
     fig, axes = plt.subplots(1, ncol, figsize=(5.2 * ncol, 5.0), squeeze=False)
     if not chosen:
@@ -158,14 +159,14 @@ def boundaries_png(model, bins=None, path=None) -> bytes:
     if chosen:
         fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=5, fontsize=8.5,
                    frameon=False, bbox_to_anchor=(0.5, -0.06))
-        fig.suptitle("Learned boundary between mode 1 (hand moves) and mode 2 (hand pushes "
-                     f"{_pushed_name(model, b)}) — paper Fig. 10", fontsize=11)
+        fig.suptitle("Learned boundary between mode 1, the hand moving alone, and mode 2, the hand pushing "
+                     f"{_pushed_name(model, b)} — paper Fig. 10", fontsize=11)
     return _png(fig, path)
 
 
 def _pushed_name(model, b) -> str:
     found = _object_of_column(model, b.pushed_cols[0])
-    return _object_name(found[1]) if found else f"group {b.pushed}"
+    return f"{found[1].name}, a {found[1].shape.kind}" if found else f"group {b.pushed}"
 
 
 # -- Fig. 11 ------------------------------------------------------------------------------------------
@@ -196,13 +197,23 @@ def _nodes_panel(ax, model, b, data, lab: str, requested, *, legend: bool) -> No
         ends = nodes[[0, -1]]
         ax.plot(ends[:, order[0]], ends[:, order[1]], "s", mfc="none", mec="k", mew=1.2, ms=10, zorder=6,
                 label="end nodes (on nearest data)" if legend and c == 0 else None)
-        # number the nodes where they are far enough apart to read; the end nodes always
+        # number the nodes where they are far enough apart to read; a curve too short for that
+        # gets one label that says how short it is (numbers on top of each other say nothing)
         gaps = np.linalg.norm(np.diff(nodes, axis=0), axis=1) if len(nodes) > 1 else np.array([1.0])
-        spaced = float(np.min(gaps)) > 0.025 * float(np.ptp(np.asarray(xlim)))
-        for i, q in enumerate(nodes):
-            if spaced or i in (0, len(nodes) - 1):
-                ax.annotate(str(i), q[order[:2]], textcoords="offset points", xytext=(5, 4), fontsize=7, zorder=7)
-        stats.append(f"c{c}: E_int {part.E_int:.3g}, max|F|/range {part.rel_F_max:.3f}")
+        span = 0.025 * float(np.ptp(np.asarray(xlim)))
+        length = float(np.sum(gaps)) if len(nodes) > 1 else 0.0
+        if float(np.min(gaps)) > span:
+            # each number outside the curve, away from the middle of the bin's data, so that
+            # numbers of neighbouring nodes do not run into each other or into the curve
+            mid = np.mean(m2, axis=0) if len(m2) else np.mean(nodes, axis=0)
+            for i, q in enumerate(nodes):
+                out = (q - mid)[order[:2]]
+                out = out / (np.linalg.norm(out) + 1e-12)
+                ax.annotate(str(i), q[order[:2]], textcoords="offset points", xytext=tuple(9 * out), fontsize=7,
+                            ha="center", va="center", zorder=7)
+        short = "" if float(np.min(gaps)) > span else " (too close together to number)"
+        stats.append(f"c{c}: {len(nodes)} nodes, length {length:.3f}{short}, E_int {part.E_int:.3g}, "
+                     f"max|F|/range {part.rel_F_max:.3f}")
     if not parts:
         why = b.curve_errors.get(lab, "no curve fitted for this bin")
         ax.text(0.03, 0.97, why[:90], transform=ax.transAxes, va="top", fontsize=8, color="tab:red")
@@ -235,7 +246,8 @@ def nodes_png(model, bins=None, path=None) -> bytes:
                     labels.append(lab)
         fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8.5, frameon=False,
                    bbox_to_anchor=(0.5, -0.08))
-        Ls = sorted({int(getattr(p, "n_segments", 0)) for lab, _ in chosen for p in b.curves.get(lab, [])})
-        fig.suptitle("Node curves z(s) fitted on the boundary"
-                     + (f" (L = {', '.join(map(str, Ls))} segments)" if Ls else "") + " — paper Fig. 11", fontsize=11)
+        # the paper's L is the number of nodes (III-E: "L denote the number of nodes"; Fig. 11: L = 9)
+        Ls = sorted({len(np.asarray(p.nodes)) for lab, _ in chosen for p in b.curves.get(lab, [])})
+        fig.suptitle("Node curves z(s) fitted on the boundary — paper Fig. 11"
+                     + (f", L = {', '.join(map(str, Ls))} nodes per curve" if Ls else ""), fontsize=11)
     return _png(fig, path)

@@ -152,18 +152,20 @@ def _bins_with_data(b, data) -> dict[str, int]:
     return out
 
 
-def pick_bins(model, b, data, bins=None, n: int = 2) -> list[tuple[str, str | None]]:
-    """Bins to draw: ``[(label drawn, label requested or None)]``.
+def pick_bins(model, b, data, bins=None, n: int = 2, *, need: str = "curves") -> list[tuple[str, str | None]]:
+    """Bins to draw: ``[(label drawn, label requested or None)]``, distinct, in the bins' order.
 
     ``bins`` holds labels ("6") or values (0.6) of the pushed group.  Default: the
     paper's q1 bins (0.6 and 0.7) on the paper scene, else the ``n`` bins with the
-    most mode-2 data.  A requested bin without a fitted curve is replaced by the
-    nearest bin that has one (or has data, when no curve was fitted at all); exact
-    matches are kept first and two requests never map to the same bin while another
-    is free.
+    most mode-2 data.  A requested bin without a fitted curve (``need="curves"``, Fig. 11) or
+    without mode-2 data (``need="data"``, Fig. 10: F is defined in every bin) is replaced by the
+    bin nearest to it that has one (or has data, when no curve was fitted at all) —
+    the nearest, even when another request already shows it: two requests that
+    share their nearest bin share its panel, whose title names the request it
+    stands for.
     """
     counts = _bins_with_data(b, data)
-    avail = sorted(b.curves) or sorted(counts)
+    avail = (sorted(b.curves) if need == "curves" else []) or sorted(counts)
     if not avail:
         return []
     w = b.bin_width
@@ -173,18 +175,17 @@ def pick_bins(model, b, data, bins=None, n: int = 2) -> list[tuple[str, str | No
         else:
             bins = sorted(counts, key=lambda lab: -counts[lab])[:n] or avail[:n]
     want = [bin_label(np.atleast_1d(v), w) if not isinstance(v, str) else v for v in bins]
-    got: dict[int, str] = {k: lab for k, lab in enumerate(want) if lab in avail}  # exact matches first
-    used = set(got.values())
-    for k, lab in enumerate(want):
-        if k in got:
-            continue
-        c = bin_centre(lab, w)
-        order = sorted(avail, key=lambda a: (float(np.linalg.norm(bin_centre(a, w) - c)), a))
-        free = [a for a in order if a not in used] or order
-        got[k] = free[0]
-        used.add(free[0])
-    out = [(got[k], None if got[k] == want[k] else want[k]) for k in range(len(want))]
-    out.sort(key=lambda t: tuple(bin_centre(t[0], w)))  # panels left to right in the bins' order
+    chosen: dict[str, str | None] = {}
+    for lab in want:
+        if lab in avail:
+            got, req = lab, None
+        else:
+            c = bin_centre(lab, w)
+            got = min(avail, key=lambda a: (float(np.linalg.norm(bin_centre(a, w) - c)), a))
+            req = lab
+        if got not in chosen or chosen[got] is None:
+            chosen[got] = req if got not in chosen else (req or chosen[got])
+    out = sorted(chosen.items(), key=lambda t: tuple(bin_centre(t[0], w)))  # panels left to right
     return out
 
 

@@ -19,6 +19,7 @@ from matplotlib import patches  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
 from planshift.figures.boundaries import _boundary_panel  # noqa: E402
+from planshift.world.scene import Box  # noqa: E402
 from planshift.figures.common import (  # noqa: E402
     _MODE_COLOURS,
     _OBJ_FILL,
@@ -66,17 +67,19 @@ def _draw_trajectory(ax, model, result, title: str, *, legend: bool = True, comp
     r = scene.arm.hand_radius
     if len(traj):
         y0, y1 = traj[0], traj[-1]
-        # objects: filled at the start, outlined where they ended
+        # objects: filled at the start, outlined where they ended.  The start fills are drawn over
+        # the end outlines (an end outline crossing another object's start hides nothing), and each
+        # end outline is solid and thick, so that a target marker beside it never hides it
         end_labelled = False
         for k, obj in enumerate(scene.objects):
             col = obj_cols.get(k)
             if col is None:
                 continue
             _draw_object(ax, obj, float(y0[col]), facecolor=_OBJ_FILL.get(obj.shape.kind, "0.85"),
-                         edgecolor="0.35", lw=1.0, zorder=1,
+                         edgecolor="0.35", lw=1.0, zorder=2.5, alpha=0.9,
                          label="objects at start" if legend and k == 0 else None)
             if abs(y1[col] - y0[col]) > 1e-3:
-                _draw_object(ax, obj, float(y1[col]), fill=False, edgecolor="0.15", lw=1.4, zorder=3,
+                _draw_object(ax, obj, float(y1[col]), fill=False, edgecolor="0.1", lw=1.8, zorder=2,
                              label="objects at end" if legend and not end_labelled else None)
                 end_labelled = True
             if not compact:
@@ -91,7 +94,7 @@ def _draw_trajectory(ax, model, result, title: str, *, legend: bool = True, comp
                 _draw_arm(ax, model, th1, alpha=0.9, label="arm at end" if legend else None)
         # the hand path, coloured by the mode of each step (what the model says moved)
         if len(traj) > 1:
-            segs, cols, seen = [], [], {}
+            segs, cols, seen, first = [], [], {}, {}
             for a, b_ in zip(traj[:-1], traj[1:]):
                 mode = model.classify(a, b_)
                 if mode is None:
@@ -100,8 +103,16 @@ def _draw_trajectory(ax, model, result, title: str, *, legend: bool = True, comp
                 segs.append([[a[hx], a[hy]], [b_[hx], b_[hy]]])
                 cols.append(_MODE_COLOURS[(n - 1) % len(_MODE_COLOURS)])
                 seen.setdefault(n, _mode_label(model, mode))
+                first.setdefault(n, (a[hx], a[hy]))
             if segs:
                 ax.add_collection(LineCollection(segs, colors=cols, linewidths=2.2, zorder=4))
+            # where each push really began (the hand's position when the next group first moved),
+            # beside the plan's via points: the two agree when the controller made the planned contact
+            for n, (x, y_) in sorted(first.items()):
+                if n > 1:
+                    ax.plot(x, y_, "D", mfc="white", mec=_MODE_COLOURS[(n - 1) % len(_MODE_COLOURS)], mew=1.6,
+                            ms=7, zorder=8, label="push began here" if legend and n == min(k for k in first if k > 1)
+                            else None)
             if legend:
                 for n, lab in sorted(seen.items()):
                     ax.plot([], [], "-", color=_MODE_COLOURS[(n - 1) % len(_MODE_COLOURS)], lw=2.2,
@@ -121,9 +132,11 @@ def _draw_trajectory(ax, model, result, title: str, *, legend: bool = True, comp
             continue
         obj = found[1]
         c = _object_centre(obj, v)
-        _draw_object(ax, obj, v, fill=False, edgecolor="k", lw=1.2, ls="--", zorder=3)
-        ax.plot(c[0], c[1], "x", color="k", ms=12, mew=2.5, zorder=7,
-                label="target" if legend else None)
+        # an object's target: its outline there (dashed, thin) and a marker *above* it, not on
+        # its centre, where it would hide the object's end position
+        _draw_object(ax, obj, v, fill=False, edgecolor="k", lw=0.9, ls="--", zorder=3)
+        top = (obj.shape.height / 2 if isinstance(obj.shape, Box) else obj.shape.radius) + 0.06
+        ax.plot(c[0], c[1] + top, "v", color="k", ms=9, zorder=7, label="target" if legend else None)
     # via points of the (first) plan: on the hand plane, or on a rail for an object pusher
     vias = ((result.get("plan") or {}).get("via_points")) or []
     first, n_via = True, 0

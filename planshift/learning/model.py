@@ -31,7 +31,7 @@ class Settings:
     reach_radius: float = 0.05    # R_r of III.29–III.30 (two exploratory push steps)
     hand_step: float = 0.02       # β of Alg. II (c)-i in the hand's planning space
     object_step: float = 0.015    # β in an object's planning space
-    n_nodes: int = 9              # L + 1 nodes per boundary curve (the paper's L = 9 gives 9 nodes here)
+    n_nodes: int = 9              # L, the nodes of each boundary curve (III-E: "L denote the number of nodes"; Fig. 11: L = 9)
 
     def to_tree(self) -> dict:
         return dict(self.__dict__)
