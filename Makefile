@@ -1,27 +1,43 @@
 # Two commands do all the set-up on a fresh machine:
 #   make demo   learn on the built-in `paper` scene, run the paper's three tasks, write figures
 #   make test   the whole test suite (CI runs exactly this)
-# Each creates and uses the local virtual environment .venv by itself.
+# Each creates and uses the local virtual environment .venv by itself, and says what it does.
+# Afterwards run the command line as .venv/bin/planshift, or `. .venv/bin/activate` first.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo test test-fast bench serve bench-service docker-check clean
+.PHONY: demo figures test test-fast browser bench serve bench-service docker-check clean
 
 $(STAMP): pyproject.toml
+	@echo "==> [1/3] creating the virtual environment $(VENV) with $(PYTHON)"
 	$(PYTHON) -m venv $(VENV)
+	@echo "==> [2/3] upgrading pip in $(VENV)"
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
-	touch $(STAMP)
+	@echo "==> [3/3] installing planshift and its test extras into $(VENV) (1-2 min; pip reports each package)"
+	$(BIN)/python -m pip install --progress-bar on -e '.[test]'
+	@touch $(STAMP)
+	@echo "==> set-up done: run .venv/bin/planshift --help (or '. .venv/bin/activate' and then planshift --help)"
 
 demo: $(STAMP)
 	$(BIN)/planshift demo --out out
 
-test: $(STAMP)
+# the README's picture: the overview page `make demo` draws
+figures: demo
+	cp out/overview.png docs/figures.png
+	@echo "==> docs/figures.png updated from out/overview.png"
+
+# the HTML replay's test drives Debian's chromium headless (tests/test_replay.py)
+browser:
+	@command -v chromium >/dev/null || { \
+	  echo "==> installing chromium from Debian for the HTML replay's browser test (apt-get; needs root)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
 
-test-fast: $(STAMP)
+test-fast: $(STAMP) browser
 	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: $(STAMP)

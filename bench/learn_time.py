@@ -35,20 +35,24 @@ from planshift.learning.protocol import learn  # noqa: E402
 TARGET_S = 20.0
 
 
+from planshift.cli.progress import LearnBar  # noqa: E402
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,2,5 (default 0-9)")
     ap.add_argument("--quick", action="store_true", help="seeds 0-2 only")
     ap.add_argument("--no-cache", action="store_true", help="do not write the models to the tasks.py cache")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = ap.parse_args(argv)
     seeds = [0, 1, 2] if args.quick else parse_seeds(args.seeds)
     src = source_hash()
     babble("paper", 200, 0)  # warm-up: the first DART world pays one-off costs a user pays once per process
     rows = []
-    for seed in seeds:
+    for k, seed in enumerate(seeds):
         t0, c0 = time.perf_counter(), time.process_time()
-        with stdout_to_stderr():  # stdout is for the JSON lines only
-            model = learn("paper", seed=seed)
+        with stdout_to_stderr(), LearnBar(quiet=args.quiet, label=f"seed {seed} ({k + 1}/{len(seeds)})") as bar:
+            model = learn("paper", seed=seed, progress=bar)  # stdout is for the JSON lines only
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         row = {"seed": seed, "total_s": round(float(model.timings.get("total_s", wall)), 3)}
         row.update({k: v for k, v in model.timings.items() if k != "total_s"})

@@ -44,6 +44,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from planshift.cli.progress import steps  # noqa: E402
 from planshift.planning.controller import rollout  # noqa: E402
 from planshift.cli.demo import stdout_to_stderr  # noqa: E402
 from planshift.errors import PlanshiftError, UnreachableTargetError  # noqa: E402
@@ -262,6 +263,7 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset of " + ",".join(KINDS))
     ap.add_argument("--fresh", action="store_true", help="relearn even if a cached model exists")
     ap.add_argument("--details", default=None, help="also write every run as JSON lines to this file")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar or per-run lines on stderr")
     args = ap.parse_args(argv)
     seeds = [0, 1, 2] if args.quick else parse_seeds(args.seeds)
     kinds = [k for k in args.kinds.split(",") if k]
@@ -273,11 +275,16 @@ def main(argv=None) -> int:
     # boundary, and a freed model's id can be reused by the next one's boundary.
     models = []
     t_all = time.perf_counter()
+    per_seed = {"random-hand": args.random, "random-box": args.random, "random-disc": args.random,
+                "unreachable": len(UNREACHABLE)}
+    bar = steps(None, total=len(seeds) * sum(per_seed.get(k, 1) for k in kinds), desc="runs", quiet=args.quiet)
+    say = (lambda text: None) if args.quiet else (lambda text: bar.write(text.rstrip("\n"), file=sys.stderr))
     for seed in seeds:
+        bar.set_description(f"seed {seed}: learning")
         model, learn_s, cached = get_model(seed, fresh=args.fresh)
         models.append(model)
-        sys.stderr.write(f"seed {seed}: model {'from cache' if cached else f'learned in {learn_s:.1f} s'}; "
-                         f"groups {model.groups}\n")
+        bar.set_description(f"seed {seed}")
+        say(f"seed {seed}: model {'from cache' if cached else f'learned in {learn_s:.1f} s'}; groups {model.groups}")
         for kind in kinds:
             for target, ep in targets_for(kind, seed, args.random, model.scene):
                 t0 = time.perf_counter()
@@ -288,8 +295,9 @@ def main(argv=None) -> int:
                 recs[kind].append(rec)
                 status = "ok" if rec["success"] else ("refused" if rec["refused"] else "FAIL")
                 extra = f" err {rec['final_error']:.4f} steps {rec['steps']}" if "steps" in rec else ""
-                sys.stderr.write(f"  {kind:<12} {json.dumps(rec['target']):<32} {status:<7}{extra}\n")
-        sys.stderr.flush()
+                say(f"  {kind:<12} {json.dumps(rec['target']):<32} {status:<7}{extra}")
+                bar.update(1)
+    bar.close()
     for kind in kinds:
         print(json.dumps(aggregate(kind, recs[kind], seeds)), flush=True)
     if args.details:

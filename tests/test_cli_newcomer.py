@@ -228,6 +228,8 @@ def test_progress_fractions_move_monotonically_inside_the_fits():
     second = stages.index("explore2") + 1
     inside = {round(f, 4) for s, f in seen[second:] if s == "fit"}
     assert len(inside) >= 4, inside
+    # and nowhere does it jump: the SVM search reports each sigma, the curves each bin
+    assert max(b - a for a, b in zip(fr, fr[1:])) < 0.1
 
 
 # -- plan and run -------------------------------------------------------------------------------------

@@ -74,6 +74,13 @@ def test_replay_page_steps_and_draws_the_rollout(model, browser, tmp_path):
 
     result = rollout(model, target={3: 1.9}, seed=0)
     assert result["success"]
+    # the hand makes the planned contact: the box starts moving with the hand across the face where
+    # via point 1 is (it used to clip the box's top corner on the way and push from there)
+    first = next(t for t, m in enumerate(result["mode_trajectory"]) if m and len(m) > 1)
+    via = result["plan"]["via_points"][0]
+    lateral = np.array([-via["normal"][1], via["normal"][0]])
+    hand_at = np.asarray(result["trajectory"][first - 1][:2])
+    assert abs(float((hand_at - np.asarray(via["point"])) @ lateral)) < 0.03
     page_path = tmp_path / "replay.html"
     page_path.write_text(replay_html(model, result, title="Task 3"))
     ctx, page, errors = _open(browser, page_path)

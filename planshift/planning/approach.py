@@ -36,17 +36,52 @@ def _segment_hits(a, b, c, r) -> bool:
     return float(np.linalg.norm(a + t * ab - c)) < r
 
 
-def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, float], *, margin: float = 0.08) -> list[np.ndarray]:
+def contact_region(model, b, y: np.ndarray):
+    """The region the observed contacts enclose (their convex hull, moved to the object's position).
+
+    The contacts are hand-centre positions at which the hand touched the object, so the hand's
+    centre inside their hull means touching it.  A disc (:func:`object_disc`) overstates a box's
+    sides and cuts its corners: a path the disc test passed clipped a box corner and pushed it from
+    there (Task 3, seed 0).  Returns a ``scipy.spatial.Delaunay`` or None (too few contacts, 1-D).
+    """
+    from scipy.spatial import Delaunay, QhullError
+
+    pts = b.contacts_now(y[b.pushed_cols], model.maps[b.pushed])
+    if pts.shape[1] != 2 or len(pts) < 4:
+        return None
+    lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
+    try:
+        return Delaunay(np.clip(pts, lo, hi))
+    except QhullError:
+        return None
+
+
+def _segment_enters(a, b, region, step: float = 0.005) -> bool:
+    if region is None:
+        return False
+    n = max(2, int(np.ceil(float(np.linalg.norm(b - a)) / step)) + 1)
+    samples = a[None, :] + np.linspace(0.0, 1.0, n)[1:-1, None] * (b - a)[None, :]
+    return bool(len(samples)) and bool(np.any(region.find_simplex(samples) >= 0))
+
+
+def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, float], *, margin: float = 0.08,
+          region=None) -> list[np.ndarray]:
     """Waypoints from ``hand`` to ``staging`` that keep outside the object's disc.
 
     The shortest path in the visibility graph of the hand, the staging point and 24 points
     on the inflated circle around the object that lie in the hand's reachable region R:
-    one waypoint is not always enough (the disc overstates a box's corners).
+    one waypoint is not always enough (the disc overstates a box's corners).  With ``region``
+    (:func:`contact_region`) a segment must also stay out of the contacts' hull, which holds a
+    box's corners that the disc's core cuts off.
     """
     c, r = disc
     r_out = r + margin
     core = 0.85 * r  # the curves run a hand radius outside the object: its core is inside them
-    if not _segment_hits(hand, staging, c, core):
+
+    def blocked(a, b_) -> bool:
+        return _segment_hits(a, b_, c, core) or _segment_enters(a, b_, region)
+
+    if not blocked(hand, staging):
         return [staging]
     hand_reach = _hand_reach_points(model)
     ring = [c + r_out * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 24, endpoint=False)]
@@ -64,7 +99,7 @@ def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, 
             break
         done[i] = True
         for j in range(n):
-            if done[j] or _segment_hits(nodes[i], nodes[j], c, core):
+            if done[j] or blocked(nodes[i], nodes[j]):
                 continue
             d = dist[i] + float(np.linalg.norm(nodes[j] - nodes[i]))
             if d < dist[j]:

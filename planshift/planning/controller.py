@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.planning.approach import object_disc, route
+from planshift.planning.approach import contact_region, object_disc, route
 from planshift.errors import UnreachableTargetError
 from planshift.mapping.chain import ChainMotion
 from planshift.planning.planner import Plan, plan as make_plan
@@ -158,7 +158,8 @@ class Controller:
         if self.sub == "route":
             if self.ways is None:
                 if tip == 0:
-                    self.ways = route(m, ytip, point + STAGING * n, object_disc(m, b, y))
+                    self.ways = route(m, ytip, point + STAGING * n, object_disc(m, b, y),
+                                      region=contact_region(m, b, y))
                 else:
                     self.ways = [point + STAGING * n]
             d = self.ways[0] - ytip
