@@ -189,5 +189,6 @@ def test_targets_just_past_the_reachable_region_are_refused(paper_model, start, 
     edge = max(float(pts.max()) for _, pts in m.reach.cells_of(tau)) + m.reach.radius[group]
     inside = plan(m, observation=start.y, joints=start.theta, target={index: edge - 1e-3})
     assert inside.mode_sequence == [m.mode_groups(t) for t in tau]
-    with pytest.raises(UnreachableTargetError, match="outside every reachable region"):
+    # the reason says where pushing took the group during learning (issue 15)
+    with pytest.raises(UnreachableTargetError, match="behind where pushing can take"):
         plan(m, observation=start.y, joints=start.theta, target={index: edge + 1e-3})

@@ -101,9 +101,9 @@ def test_a_setting_edited_in_the_header_is_refused(model):
 
 
 @pytest.mark.parametrize("target, words", [
-    ({3: 3.0}, "reachable region"),
-    ({0: 3.0, 1: 3.0}, "reachable region"),
-    ({2: -1.0}, "reachable region"),
+    ({3: 3.0}, r"y\[3\] = 3.000 is beyond the end of object2's rail"),  # the reasons give values (issue 15)
+    ({0: 3.0, 1: 3.0}, r"outside every region group 0 \(the robot\) reached"),
+    ({2: -1.0}, r"y\[2\] = -1.000 is beyond the end of object1's rail"),
     ({0: 1.0, 2: 0.5}, "different groups"),
     ({0: 1.0}, "part of group"),
 ])

@@ -225,7 +225,7 @@ def overview_png(model, results: list[tuple[str, dict]], path=None) -> bytes:
     fig, axes = plt.subplots(nrow, ncol, figsize=(6.2 * ncol, 4.6 * nrow), squeeze=False)
     flat = list(axes.ravel())
     b, data = hand_boundary(model)
-    chosen = pick_bins(model, b, data, None, n=1)[:1] if b is not None else []
+    chosen = pick_bins(model, b, data, None, n=1, need="data")[:1] if b is not None else []
     if chosen:
         _boundary_panel(flat[0], model, b, data, chosen[0][0], chosen[0][1], legend=True)
         flat[0].legend(fontsize=7, loc="upper right", framealpha=0.85)
