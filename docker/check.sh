@@ -188,6 +188,14 @@ print(f"[check] rollout hand->[1.3, 0.6]: success={roll['success']} steps={roll[
       f"final_error={roll['final_error']:.4f}", file=sys.stderr)
 if not roll["success"]:
     raise SystemExit(f"the rollout did not reach the target: {roll.get('reason')}")
+req = urllib.request.Request(base + f"/v1/models/{model['id']}/rollouts", method="POST",
+                             data=json.dumps({"target": target, "seed": 0}).encode(),
+                             headers={"Content-Type": "application/json", "Accept": "text/html"})
+with urllib.request.urlopen(req, timeout=300) as r:
+    page = r.read().decode()
+    if not r.headers.get("Content-Type", "").startswith("text/html") or 'id="replay-data"' not in page:
+        raise SystemExit(f"the rollout as text/html is not the replay page: {r.headers.get('Content-Type')}")
+print(f"[check] rollout as text/html: the replay page, {len(page)} bytes", file=sys.stderr)
 PY
 
 # the container's own health check agrees
