@@ -258,6 +258,14 @@ def test_predicted_motion_of_each_mode_starts_where_its_group_is(model_file, inp
         assert seg["length"] == pytest.approx(float(np.linalg.norm(to - from_)))
     box = out["predicted"][1]
     assert box["group"] == 1 and box["from"] == [y[2]]
+    # g is spelt out: each pair's boundary, curve node and the values of the pushed group's bin
+    for pair, ex, via in zip(out["g"], out["g_explained"], out["via_points"]):
+        assert ex["boundary"] == via["boundary"] and ex["pushed_bin"] == pair[1]
+        assert pair[0] == f"c{ex['curve_component']}:{ex['curve_node']}"
+    lo, hi = out["g_explained"][0]["pushed_values"][0]
+    assert (lo + hi) / 2 == pytest.approx(0.1 * int(out["g"][0][1]))  # bin "9" covers 0.85..0.95
+    if not out["reach_relaxed"]:
+        assert lo <= y[2] < hi  # the box's bin holds where the box is
 
 
 def test_run_writes_an_html_replay(model_file, tmp_path, inproc):

@@ -105,7 +105,7 @@ Output of plan: `group` (the target's group), `target_mode` and `mode_sequence` 
 passes through, each as the groups that move in it), `transition_sequence` (tau of paper III-G),
 `g` (g-dagger of Alg. II: one [s_label, y_label] pair per transition; s_label "cC:S" is component C
 of the boundary curve and the node S nearest the contact, y_label the bin of the pushed group's
-value, round(value / 0.1), e.g. "7" for 0.65..0.75), `via_points` (the contact point on each
+value, round(value / 0.1), e.g. "7" for 0.65..0.75; `g_explained` spells each out), `via_points` (the contact point on each
 boundary and its push normal), `predicted` (each mode's planned motion of its moving group: from,
 to and length), `reach_relaxed` / `reach_distance` (whether a neighbouring bin's reachable region
 was used, and how far the target is from the nearest point reached during learning)."""

@@ -46,6 +46,21 @@ class Plan:
     reach_relaxed: bool = False
     reach_distance: float = 0.0
     timings_ms: dict = field(default_factory=dict)
+    bin_width: float = 0.1
+
+    def g_explained(self) -> list[dict]:
+        """g† spelt out, one entry per transition: the boundary, the curve component and node of
+        the contact (ℓ_s), and the bin of the pushed group's value (ℓ_y) with the values it covers."""
+        out = []
+        w = self.bin_width
+        for k, (s_lab, y_lab) in enumerate(self.g):
+            comp, _, node = str(s_lab).partition(":")
+            idx = [int(i) for i in str(y_lab).split(";")]
+            out.append({"boundary": self.via_points[k]["boundary"] if k < len(self.via_points) else None,
+                        "curve_component": int(comp.lstrip("c") or 0), "curve_node": int(node or 0),
+                        "pushed_bin": str(y_lab),
+                        "pushed_values": [[round((i - 0.5) * w, 6), round((i + 0.5) * w, 6)] for i in idx]})
+        return out
 
     def to_dict(self) -> dict:
         return {
@@ -55,6 +70,7 @@ class Plan:
             "target_mode": self.target_mode,
             "transition_sequence": list(self.tau),
             "g": [list(s) for s in self.g],
+            "g_explained": self.g_explained(),
             "mode_sequence": self.mode_sequence,
             "via_points": self.via_points,
             "predicted": self.predicted,
@@ -133,7 +149,7 @@ def plan(model, *, observation, joints, target) -> Plan:
     t2 = time.perf_counter()
     return Plan(target=tgt, group=group, target_mode=tau[-1], tau=tau, g=g,
                 mode_sequence=[model.mode_groups(m) for m in tau], via_points=via, predicted=predicted,
-                reach_relaxed=off > 0, reach_distance=round(dist, 5),
+                reach_relaxed=off > 0, reach_distance=round(dist, 5), bin_width=model.settings.bin_width,
                 timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
 
 
