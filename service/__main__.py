@@ -4,6 +4,9 @@ from __future__ import annotations
 import argparse
 import os
 
+import sys
+
+from service.core import StartupError
 from service.main import serve
 
 
@@ -13,7 +16,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--port", type=int, default=int(os.environ.get("PLANSHIFT_PORT", "8000")))
     p.add_argument("--data-dir", default=None, help="default: $PLANSHIFT_DATA_DIR or ./planshift-data")
     a = p.parse_args(argv)
-    serve(a.host, a.port, a.data_dir)
+    try:
+        serve(a.host, a.port, a.data_dir)
+    except StartupError as exc:
+        sys.stderr.write(f"planshift: {exc}\n")
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

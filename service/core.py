@@ -1,27 +1,45 @@
 """The service's state and the work behind the routes, independent of HTTP routing.
 
-:class:`Core` owns the store, the job runner and the in-memory caches (loaded models, live
-controllers, rendered figures), and calls the library's public API.  Routers translate HTTP to
-these calls; errors come back as :class:`service.problems.ServiceError` or the library's own
-:class:`planshift.errors.PlanshiftError`, which :mod:`service.routers` maps to problem+json.
+:class:`Core` owns the store, the job runner (the in-process pool, or the RQ queue) and the
+in-memory caches (loaded models, controllers, rendered figures), and calls the library's public
+API.  Routers translate HTTP to these calls; errors come back as :class:`service.problems.ServiceError`
+or the library's own :class:`planshift.errors.PlanshiftError`, which :mod:`service.problems` maps to
+problem+json.
+
+Everything a later request needs is in the database, so that any replica can serve it: the caches
+only save work and are checked against the database (a model by its checksum, a controller by the
+number of steps its plan has taken).
 """
 from __future__ import annotations
 
+import dataclasses
+import errno
 import inspect
 import logging
+import os
+import secrets
+import shutil
 import threading
 import time
 from collections import OrderedDict
 from typing import Any
 
+from service import db
 from service import store as st
-from service.jobs import JobRunner, JobSpec, LocalProcessRunner, QueueFullError
+from service.jobs import JobSpec, LocalProcessRunner, QueueFullError
+from service.lock import DataDirLock, LockedError, PostgresRunnerLock
 from service.problems import ServiceError
 from service.settings import Settings
 
 log = logging.getLogger("planshift.service")
 
 LEARN_TARGET = "service.worker:learn_job"
+STORAGE_FULL = ("the service's storage is full (no space left for the database); nothing was stored —"
+                " free space and retry")
+
+
+class StartupError(Exception):
+    """The service cannot start with these settings; the message is one sentence for the operator."""
 
 
 class _LRU:
@@ -87,7 +105,7 @@ class FairLock:
 
 
 class StoreJobEvents:
-    """Runner events written to the store (progress throttled: every write is an fsync)."""
+    """Events of the in-process runner written to the store (progress throttled: every write is a commit)."""
 
     def __init__(self, store: st.Store) -> None:
         self.store = store
@@ -105,14 +123,28 @@ class StoreJobEvents:
         self.store.job_progress(job_id, stage, fraction)
 
     def on_succeeded(self, job_id: str, artifact: bytes, meta: dict[str, Any]) -> None:
+        from service import metrics
+        from service.queue import STORAGE_FULL_JOB
+
         self._last.pop(job_id, None)
-        sha = self.store.put_artifact(artifact)  # durable before the row commits
-        self.store.job_succeeded(job_id, sha256=sha, size=len(artifact), summary=meta.get("summary") or {})
+        try:
+            sha = self.store.job_succeeded(job_id, data=artifact, summary=meta.get("summary") or {})
+        except Exception as exc:
+            if not db.is_disk_full(exc):
+                raise
+            log.error("job failed: storage full", extra={"job_id": job_id})
+            self.store.job_finished_badly(job_id, state="failed", error=STORAGE_FULL_JOB)
+            metrics.learn_job_done("failed", None)
+            return
+        metrics.learn_job_done("succeeded" if sha else "dropped", None)
         log.info("job succeeded", extra={"job_id": job_id, "sha256": sha, "size": len(artifact)})
 
     def on_failed(self, job_id: str, error: str) -> None:
+        from service import metrics
+
         self._last.pop(job_id, None)
-        self.store.job_finished_badly(job_id, state="failed", error=error)
+        if self.store.job_finished_badly(job_id, state="failed", error=error):
+            metrics.learn_job_done("failed", None)
         log.warning("job failed", extra={"job_id": job_id, "error": error})
 
     def on_cancelled(self, job_id: str) -> None:
@@ -129,34 +161,157 @@ def n_joints(scene: dict[str, Any]) -> int:
     return len(scene["arm"]["links"])
 
 
+def _os_reason(exc: OSError) -> str:
+    return exc.strerror or errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+
+
+def check_data_dir(settings: Settings) -> None:
+    """The SQLite data directory exists (or can be made), is a directory and is writable; else StartupError."""
+    d = settings.data_dir
+    if d.exists() and not d.is_dir():
+        raise StartupError(f"the data directory {d} is not a directory (PLANSHIFT_DATA_DIR)")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        probe = d / f".planshift-probe-{secrets.token_hex(4)}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise StartupError(f"the data directory {d} is not usable: {_os_reason(exc)} (PLANSHIFT_DATA_DIR)") from None
+
+
 class Core:
-    def __init__(self, settings: Settings, runner: JobRunner | None = None) -> None:
+    def __init__(self, settings: Settings, runner: LocalProcessRunner | None = None) -> None:
         self.settings = settings
-        self.store = st.Store(settings.data_dir).open()
-        self.events = StoreJobEvents(self.store)
-        self.runner: JobRunner = runner or LocalProcessRunner(
-            self.events,
-            max_running=settings.max_concurrent_jobs,
-            max_queued=settings.max_queued_jobs,
-            timeout_s=settings.job_timeout_s,
-        )
+        self.queue: Any = None
+        self.runner: LocalProcessRunner | None = None
+        self._lock: DataDirLock | PostgresRunnerLock | None = None
+        self.store = st.Store(settings.data_dir, settings.database_url)
+        try:
+            self._open(runner)
+        except BaseException:
+            self.close()
+            raise
         self._submit_lock = threading.Lock()
         self._models = _LRU(settings.model_cache_size)
         self._controllers = _LRU(settings.plan_cache_size)
         self._figures = _LRU(8)
+        self.last_disk_full = 0.0  # monotonic time of the last write refused for want of space
         # One library call at a time.  The planner keeps CasADi/IPOPT solver objects in a process-wide
         # cache, and two threads inside one of them crash the whole process (a segfault, reproduced with
         # four threads planning at once); matplotlib's pyplot is not thread-safe either.  The GIL already
         # holds this process to about one core, so the lock costs little throughput; for more, run more
-        # replicas behind a balancer, each with its own data directory.
+        # replicas (the queue form): every one serves every plan.
         self._library_lock = FairLock()
         self._rollouts = threading.BoundedSemaphore(settings.max_concurrent_rollouts)
 
+    def _open(self, runner: LocalProcessRunner | None) -> None:
+        s = self.settings
+        if s.queue_url and self.store.sqlite:
+            raise StartupError("PLANSHIFT_QUEUE_URL needs a database that every server and worker reaches:"
+                               " set PLANSHIFT_DATABASE_URL=postgresql://... (SQLite serves one process)")
+        if self.store.sqlite:
+            check_data_dir(s)
+        try:
+            if self.store.sqlite:
+                self._lock = DataDirLock(s.data_dir).acquire()
+            self.store.open(recover=False)
+            if not self.store.sqlite and not s.queue_url:
+                self._lock = PostgresRunnerLock(self.store.engine).acquire()
+        except LockedError as exc:
+            raise StartupError(str(exc)) from None
+        except st.StoreError as exc:
+            raise StartupError(f"the database cannot be used: {exc}") from None
+        except OSError as exc:
+            raise StartupError(f"the data directory {s.data_dir} is not usable: {_os_reason(exc)}") from None
+        except Exception as exc:  # noqa: BLE001 - SQLAlchemy/driver errors: one sentence, no traceback
+            if db.is_disk_full(exc):
+                raise StartupError("the database's storage is full; free space and start again") from None
+            orig = getattr(exc, "orig", None) or exc
+            first = str(orig).strip().splitlines()[0] if str(orig).strip() else type(orig).__name__
+            raise StartupError(f"the database cannot be used ({type(orig).__name__}: {first})") from None
+        if s.queue_url:
+            from service.queue import RQRunner
+
+            self.queue = RQRunner(s, self.store)
+            try:
+                self.queue.ping()
+            except Exception as exc:  # noqa: BLE001
+                raise StartupError(f"the job queue PLANSHIFT_QUEUE_URL is not reachable ({type(exc).__name__})")
+        else:
+            self.store.recovered = self.store.recover()
+            self.runner = runner or LocalProcessRunner(
+                StoreJobEvents(self.store), max_running=s.max_concurrent_jobs, max_queued=s.max_queued_jobs,
+                timeout_s=s.job_timeout_s)
+
     def close(self) -> None:
-        active = self.runner.shutdown()
-        for job_id in active:
-            self.store.job_finished_badly(job_id, state="failed", error=st.INTERRUPTED)
+        if self.runner is not None:
+            for job_id in self.runner.shutdown():
+                try:
+                    self.store.job_finished_badly(job_id, state="failed", error=st.INTERRUPTED)
+                except Exception:  # noqa: BLE001 - the next start recovers it
+                    log.exception("could not record an interrupted job", extra={"job_id": job_id})
+            self.runner = None
+        if self.queue is not None:
+            self.queue.shutdown()
+            self.queue = None
+        if self._lock is not None and not isinstance(self._lock, DataDirLock):
+            self._lock.release()
         self.store.close()
+        if isinstance(self._lock, DataDirLock):
+            self._lock.release()  # last: nobody may open the data directory before the store is closed
+        self._lock = None
+
+    @property
+    def form(self) -> str:
+        return "queue" if self.queue is not None else "embedded"
+
+    # ------------------------------------------------------------------ health
+    def readiness(self) -> dict[str, Any]:
+        """Counts for /readyz; raises ServiceError(503) with the reason (never a path, pid or thread)."""
+        def not_ready(reason: str) -> ServiceError:
+            return ServiceError(503, f"not ready: {reason}", slug="not-ready", headers={"Retry-After": "5"})
+
+        try:
+            self.store.ping()
+            models = self.store.model_counts()
+            jobs = self.store.job_counts()
+        except Exception as exc:  # noqa: BLE001 - any failure means not ready
+            log.warning("readiness: database check failed", exc_info=True)
+            raise not_ready("the storage is full" if db.is_disk_full(exc) else "the database is not reachable") from None
+        if self.store.sqlite:
+            d = self.settings.data_dir
+            try:
+                free = shutil.disk_usage(d).free
+                probe = d / f".ready-{secrets.token_hex(6)}"
+                with open(probe, "wb") as f:
+                    f.write(b"\0" * 4096)
+                    f.flush()
+                    os.fsync(f.fileno())
+                probe.unlink()
+            except OSError as exc:
+                log.warning("readiness: data directory check failed", exc_info=True)
+                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise not_ready("the data directory's file system is full") from None
+                if exc.errno == errno.EROFS:
+                    raise not_ready("the data directory is on a read-only file system") from None
+                raise not_ready(f"the data directory is not writable ({_os_reason(exc)})") from None
+            if free < self.settings.min_free_bytes:
+                raise not_ready(f"the data directory's file system is full ({free // 1_048_576} MiB free; at least"
+                                f" {self.settings.min_free_bytes // 1_048_576} MiB are needed, PLANSHIFT_MIN_FREE_BYTES)")
+        if time.monotonic() - self.last_disk_full < 30.0:
+            raise not_ready("the storage is full (a write was refused for want of space in the last 30 s)")
+        if self.queue is not None:
+            try:
+                self.queue.ping()
+            except Exception:  # noqa: BLE001
+                log.warning("readiness: queue check failed", exc_info=True)
+                raise not_ready("the job queue is not reachable") from None
+        return {"models": sum(models.values()), "models_corrupt": models.get("corrupt", 0),
+                "jobs_running": jobs["running"], "jobs_queued": jobs["queued"]}
+
+    def storage_full(self) -> ServiceError:
+        self.last_disk_full = time.monotonic()
+        return ServiceError(507, STORAGE_FULL, slug="storage-full", headers={"Retry-After": "30"})
 
     # ------------------------------------------------------------------ learning
     def check_scene_limits(self, scene: dict[str, Any]) -> None:
@@ -181,49 +336,89 @@ class Core:
                        budget: dict[str, Any] | None) -> tuple[st.ModelRow, st.JobRow]:
         self.check_scene_limits(scene)
         self.check_budget_limits(budget)
-        with self._submit_lock:  # check capacity, create rows and queue as one step
-            if self.runner.stats().full:
-                raise self._busy("learning jobs")
-            model, job = self.store.create_learning(scene=scene, scene_name=scene_name, seed=seed, budget=budget)
+        s = self.settings
+        with self._submit_lock:  # check capacity, create rows and queue as one step (in this process)
+            if self.runner is not None and self.runner.stats().full:
+                st_ = self.runner.stats()
+                raise self._busy(st_.running, st_.queued)
             try:
-                self.runner.submit(JobSpec(job.id, LEARN_TARGET, {"scene": scene, "seed": seed, "budget": budget}))
+                model, job = self.store.create_learning(
+                    scene=scene, scene_name=scene_name, seed=seed, budget=budget,
+                    runner="rq" if self.queue is not None else "local",
+                    max_running=s.max_concurrent_jobs, max_queued=s.max_queued_jobs)
+            except st.QueueFullError as exc:  # counted in the database: across replicas
+                raise self._busy(exc.running, exc.queued) from None
+            try:
+                if self.queue is not None:
+                    self.queue.submit(job.id)
+                else:
+                    assert self.runner is not None
+                    self.runner.submit(JobSpec(job.id, LEARN_TARGET, {"scene": scene, "seed": seed, "budget": budget}))
             except QueueFullError:
                 self.store.discard_learning(model.id)
-                raise self._busy("learning jobs") from None
+                st_ = self.runner.stats() if self.runner is not None else None
+                raise self._busy(st_.running if st_ else 0, st_.queued if st_ else 0) from None
             except BaseException:
                 self.store.discard_learning(model.id)
                 raise
         return self.store.get_model(model.id), self.store.get_job(job.id)
 
-    def _busy(self, what: str) -> ServiceError:
-        s = self.runner.stats()
+    def _busy(self, running: int, queued: int) -> ServiceError:
+        s = self.settings
         return ServiceError(
             429,
-            f"too many {what}: {s.running} running and {s.queued} queued, the limit"
-            f" (PLANSHIFT_MAX_CONCURRENT_JOBS={s.max_running}, PLANSHIFT_MAX_QUEUED_JOBS={s.max_queued}); retry later",
+            f"too many learning jobs: {running} running and {queued} queued, the limit"
+            f" (PLANSHIFT_MAX_CONCURRENT_JOBS={s.max_concurrent_jobs}, PLANSHIFT_MAX_QUEUED_JOBS={s.max_queued_jobs});"
+            " retry later",
             slug="too-many-jobs",
-            headers={"Retry-After": str(self.settings.retry_after_s)},
+            headers={"Retry-After": str(s.retry_after_s)},
         )
 
     def get_job(self, job_id: str) -> st.JobRow:
         try:
-            return self.store.get_job(job_id)
+            row = self.store.get_job(job_id)
+            if row.state == "running" and row.runner == "rq" and self.queue is not None:
+                self.queue.cleanup_abandoned()  # a dead worker's job becomes 'interrupted' here
+                row = self.store.get_job(job_id)
+                if row.state == "running":
+                    stage, progress = self.queue.progress(job_id)
+                    if stage is not None and progress is not None:
+                        row = dataclasses.replace(row, stage=stage, progress=max(row.progress, progress))
+            return row
         except st.NotFoundError as exc:
             raise ServiceError(404, str(exc), slug="not-found") from None
 
     def cancel_job(self, job_id: str) -> st.JobRow:
         job = self.get_job(job_id)
+        finished = ServiceError(409, f"job {job_id} has already {job.state}; there is nothing to cancel",
+                                slug="job-finished")
         if job.state not in st.ACTIVE_JOB_STATES:
+            raise finished
+        if job.runner == "local" and self.runner is not None:
+            if not self.runner.cancel(job_id):
+                job = self.store.get_job(job_id)
+                if job.state in st.ACTIVE_JOB_STATES:  # the runner lost it (should not happen): record it
+                    self.store.job_finished_badly(job_id, state="cancelled", error=None)
+                else:
+                    raise ServiceError(409, f"job {job_id} has already {job.state}; there is nothing to cancel",
+                                       slug="job-finished")
+            return self.store.get_job(job_id)
+        # queue form: the row first (a result that arrives later is dropped), then RQ stops the work
+        if not self.store.job_finished_badly(job_id, state="cancelled", error=None):
+            job = self.store.get_job(job_id)
             raise ServiceError(409, f"job {job_id} has already {job.state}; there is nothing to cancel",
                                slug="job-finished")
-        if not self.runner.cancel(job_id):
-            job = self.store.get_job(job_id)
-            if job.state in st.ACTIVE_JOB_STATES:  # the runner lost it (should not happen): record it
-                self.store.job_finished_badly(job_id, state="cancelled", error=None)
-            else:
-                raise ServiceError(409, f"job {job_id} has already {job.state}; there is nothing to cancel",
-                                   slug="job-finished")
+        if self.queue is not None:
+            self.queue.cancel(job_id)
         return self.store.get_job(job_id)
+
+    def runner_stats(self) -> dict[str, int]:
+        if self.runner is not None:
+            r = self.runner.stats()
+            return {"running": r.running, "queued": r.queued, "max_running": r.max_running, "max_queued": r.max_queued}
+        counts = self.store.job_counts()
+        return {"running": counts["running"], "queued": counts["queued"],
+                "max_running": self.settings.max_concurrent_jobs, "max_queued": self.settings.max_queued_jobs}
 
     # ------------------------------------------------------------------ models
     def get_model_row(self, model_id: str) -> st.ModelRow:
@@ -231,6 +426,11 @@ class Core:
             return self.store.get_model(model_id)
         except st.NotFoundError as exc:
             raise ServiceError(404, str(exc), slug="not-found") from None
+
+    @staticmethod
+    def _corrupt(row: st.ModelRow, reason: str | None) -> ServiceError:
+        return ServiceError(409, f"model {row.id} is corrupt: {reason or 'its stored artifact cannot be read'};"
+                            " delete it and learn it again", slug="model-corrupt")
 
     def ready_model_row(self, model_id: str) -> st.ModelRow:
         row = self.get_model_row(model_id)
@@ -242,6 +442,8 @@ class Core:
                 "poll the job and retry when it has succeeded",
                 slug="model-not-ready", job_id=job.id,
             )
+        if row.state == "corrupt":
+            raise self._corrupt(row, row.error)
         if row.state != "ready":
             why = f": {row.error}" if row.error else ""
             raise ServiceError(409, f"model {model_id} has no learned model (learning {row.state}{why})",
@@ -258,12 +460,15 @@ class Core:
         self._models.pop(model_id)
 
     def load_model(self, row: st.ModelRow) -> Any:
-        """The library's Model for a ready row, from the cache or from its verified artifact."""
+        """The library's Model for a ready row, from the cache or from its verified artifact.
+
+        An artifact that fails its checksum, or that the library refuses to read, marks the model
+        ``corrupt`` (for every replica) and is refused with 409.
+        """
         cached = self._models.get(row.id)
         if cached is not None and cached[0] == row.sha256:
             return cached[1]
-        from planshift import ModelFormatError
-        from planshift import Model
+        from planshift import Model, ModelFormatError
 
         assert row.sha256 is not None
         try:
@@ -271,8 +476,10 @@ class Core:
             with self._library_lock:
                 model = Model.from_bytes(data)
         except (st.ArtifactCorruptError, ModelFormatError) as exc:
-            log.error("artifact unreadable", extra={"model_id": row.id, "error": str(exc)})
-            raise ServiceError(500, f"the stored model {row.id} cannot be used: {exc}", slug="artifact-corrupt") from None
+            reason = str(exc).rstrip(".")
+            log.error("artifact unreadable: model marked corrupt", extra={"model_id": row.id, "error": reason})
+            self.store.mark_corrupt(row.id, row.sha256, reason)
+            raise self._corrupt(row, reason) from None
         self._models.put(row.id, (row.sha256, model))
         return model
 
@@ -296,13 +503,14 @@ class Core:
         row = self.ready_model_row(model_id)
         self.check_state(row, observation, joints, target)
         model = self.load_model(row)
+        from planshift import Controller
         from planshift import plan as make_plan
 
         with self._library_lock:
             plan = make_plan(model, observation=observation, joints=joints,
                              target={int(k): v for k, v in target.items()})
             plan_dict = st.finite_json(plan.to_dict())
-            controller = self._new_controller(model, plan)
+            controller = Controller(model, plan)
         if not plan_dict.get("feasible", True):
             raise ServiceError(422, plan_dict.get("reason") or "the planner found no feasible plan",
                                slug="unreachable-target", reason=plan_dict.get("reason"))
@@ -311,7 +519,7 @@ class Core:
             prow = self.store.create_plan(model_id=model_id, request=request, plan=plan_dict)
         except st.ConflictError as exc:  # deleted while we planned
             raise ServiceError(409, str(exc), slug="model-not-ready") from None
-        self._controllers.put(prow.id, controller)
+        self._controllers.put(prow.id, (0, threading.Lock(), controller))
         return prow
 
     def get_plan(self, plan_id: str) -> st.PlanRow:
@@ -320,32 +528,42 @@ class Core:
         except st.NotFoundError as exc:
             raise ServiceError(404, str(exc), slug="not-found") from None
 
-    @staticmethod
-    def _new_controller(model: Any, plan: Any) -> tuple[threading.Lock, Any]:
-        from planshift import Controller
+    def _controller(self, row: st.ModelRow, prow: st.PlanRow, version: int, state: dict[str, Any] | None) -> Any:
+        """The plan's controller after ``version`` steps: this process's own if it is that far, else rebuilt
+        from the stored plan and the state the last step (on any replica) stored."""
+        from planshift import Controller, Plan
 
-        return threading.Lock(), Controller(model, plan)
+        model = self.load_model(row)
+        with self._library_lock:
+            if state is None:
+                return Controller(model, Plan.from_dict(prow.plan))
+            return Controller.from_state(model, Plan.from_dict(prow.plan), state)
 
     def step(self, plan_id: str, observation: list[float], joints: list[float]) -> dict[str, Any]:
+        """One closed-loop step; the controller's state after it is stored, so the next step may go to any replica.
+
+        Two steps of one plan at the same time (from two clients, or retried on two replicas) are
+        serialised by the state's version: the one that stores second is computed again from the
+        state the first one stored.
+        """
         prow = self.get_plan(plan_id)
         row = self.ready_model_row(prow.model_id)
         self.check_state(row, observation, joints, None)
-        entry = self._controllers.get(plan_id)
-        if entry is None:
-            # after a restart or an eviction: rebuild the plan deterministically from its request
-            from planshift import plan as make_plan
-
-            model = self.load_model(row)
-            req = prow.request
-            with self._library_lock:
-                plan = make_plan(model, observation=req["observation"], joints=req["joints"],
-                                 target={int(k): v for k, v in req["target"].items()})
-                entry = self._new_controller(model, plan)
-            self._controllers.put(plan_id, entry)
-        lock, controller = entry
-        with lock, self._library_lock:
-            out = controller.step(observation, joints)
-        return st.finite_json(dict(out))
+        for _ in range(5):
+            version, state = self.store.get_plan_state(plan_id)
+            entry = self._controllers.get(plan_id)
+            if entry is None or entry[0] != version:
+                entry = (version, threading.Lock(), self._controller(row, prow, version, state))
+            _, lock, controller = entry
+            with lock, self._library_lock:
+                out = controller.step(observation, joints)
+                new_state = controller.to_state()
+            if self.store.save_plan_state(plan_id, version, new_state):
+                self._controllers.put(plan_id, (version + 1, lock, controller))
+                return st.finite_json(dict(out))
+            self._controllers.pop(plan_id)  # our copy took a step the database did not keep
+        raise ServiceError(409, f"plan {plan_id} is being stepped by another request at the same time; send one step"
+                           " at a time", slug="concurrent-step")
 
     # ------------------------------------------------------------------ rollouts + figures
     def rollout(self, model_id: str, target: dict[str, float], seed: int, max_steps: int | None) -> dict[str, Any]:

@@ -1,36 +1,84 @@
-"""Request body size limit as pure ASGI middleware (413 problem+json before any parsing).
+"""Pure ASGI middleware that runs before any routing or parsing: the API key, the body's size and its deadline.
 
-A declared ``Content-Length`` over the limit is refused without reading the body; a chunked body is
-read up to the limit and refused as soon as it goes over.  Below the limit the body is buffered
-and replayed to the application, so the routes never see a partial body.
+* :class:`AuthMiddleware` checks the API key first, from the headers alone: an unauthenticated
+  request gets 401 whatever its method, path or body, and its body is never read (so a client
+  without the key can neither make the server buffer bodies nor learn which routes exist).
+* :class:`BodyLimitMiddleware`: a declared ``Content-Length`` over the limit is refused without
+  reading the body; a chunked body is read up to the limit and refused as soon as it goes over; a
+  body that has not fully arrived within ``body_timeout_s`` gets 408.  Below the limit the body is
+  buffered and replayed to the application, so the routes never see a partial body.
+
+Every refusal here closes the connection (``Connection: close``): the unread rest of the body is not
+waited for.
 """
 from __future__ import annotations
 
+import asyncio
+import hmac
 import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.problems import PROBLEM_JSON, TYPE_PREFIX
 
+#: Routes open without a key (health for orchestrators and the balancer, metrics for Prometheus, docs).
+OPEN_PATHS = frozenset({"/healthz", "/readyz", "/metrics", "/openapi.json", "/docs", "/docs/oauth2-redirect",
+                        "/redoc"})
 
-async def send_problem(scope: Scope, send: Send, status: int, title: str, detail: str, slug: str) -> None:
-    body = json.dumps(
-        {"type": TYPE_PREFIX + slug, "title": title, "status": status, "detail": detail,
-         "instance": scope.get("path", "")}
-    ).encode()
+
+async def send_problem(scope: Scope, send: Send, status: int, title: str, detail: str, slug: str,
+                       headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    problem = {"type": TYPE_PREFIX + slug, "title": title, "status": status, "detail": detail,
+               "instance": scope.get("path", "")}
+    rid = (scope.get("state") or {}).get("request_id")
+    if rid:
+        problem["request_id"] = rid
+    body = json.dumps(problem).encode()
     await send({
         "type": "http.response.start",
         "status": status,
         "headers": [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode()),
-                    (b"connection", b"close")],
+                    (b"connection", b"close"), *(headers or [])],
     })
     await send({"type": "http.response.body", "body": body})
 
 
+class AuthMiddleware:
+    """401 before anything else unless the request carries the key (a no-op without PLANSHIFT_API_KEY)."""
+
+    CHALLENGE = [(b"www-authenticate", b'Bearer realm="planshift"')]
+
+    def __init__(self, app: ASGIApp, api_key: str | None) -> None:
+        self.app = app
+        self.key = None if api_key is None else api_key.encode()
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or self.key is None or scope["path"] in OPEN_PATHS:
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        given = headers.get(b"x-api-key")
+        auth = headers.get(b"authorization")
+        if auth is not None:
+            scheme, _, credentials = auth.partition(b" ")
+            given = credentials.strip() if scheme.lower() == b"bearer" and credentials.strip() else None
+        if not given:
+            await send_problem(scope, send, 401, "Unauthorized",
+                               "This route needs an API key: send 'Authorization: Bearer KEY' or 'X-API-Key: KEY'.",
+                               "unauthorized", self.CHALLENGE)
+            return
+        if not hmac.compare_digest(given, self.key):
+            await send_problem(scope, send, 401, "Unauthorized", "The API key is not valid.", "unauthorized",
+                               self.CHALLENGE)
+            return
+        await self.app(scope, receive, send)
+
+
 class BodyLimitMiddleware:
-    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_body_bytes: int, body_timeout_s: float = 20.0) -> None:
         self.app = app
         self.max = max_body_bytes
+        self.timeout = body_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS", "TRACE"):
@@ -53,8 +101,14 @@ class BodyLimitMiddleware:
                 return
         chunks: list[bytes] = []
         size = 0
+        deadline = asyncio.get_running_loop().time() + self.timeout
         while True:
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - asyncio.get_running_loop().time()))
+            except TimeoutError:
+                await send_problem(scope, send, 408, "Request Timeout",
+                                   f"The request body did not arrive within {self.timeout:g} s.", "body-timeout")
+                return
             if message["type"] == "http.disconnect":
                 return
             chunk = message.get("body", b"")

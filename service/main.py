@@ -1,8 +1,13 @@
 """The application factory and the server entry point.
 
-``create_app(settings)`` builds the FastAPI app: middleware (request id + metrics, body limit),
-problem+json handlers, and one router per resource, with the API key required on /v1 when one is
-configured.  ``serve(host, port, data_dir)`` runs it under uvicorn (``planshift serve`` calls it).
+``create_app(settings)`` builds the FastAPI app: middleware (request id + metrics, API key, body
+limit and deadline), problem+json handlers, and one router per resource, with the API key required
+on every route but health, metrics and docs when one is configured.  ``serve(host, port, data_dir)``
+opens the store (refusing with one sentence when it cannot: :class:`service.core.StartupError`) and
+then runs the app under uvicorn (``planshift serve`` calls it).
+
+No trailing-slash redirects: ``/v1/models/`` is a 404, not a 307 to a URL built from the request's
+``Host`` header.
 """
 from __future__ import annotations
 
@@ -17,10 +22,10 @@ from fastapi.openapi.utils import get_openapi
 
 from planshift import __version__
 from service import logs, problems
-from service.core import Core
+from service.core import Core, StartupError
 from service.deps import require_api_key
-from service.limits import BodyLimitMiddleware
-from service.metrics import Metrics, RequestMiddleware
+from service.limits import AuthMiddleware, BodyLimitMiddleware
+from service.metrics import RequestMiddleware
 from service.routers import health, jobs, models, plans, rollouts
 from service.settings import Settings, get_settings
 
@@ -33,14 +38,16 @@ Every error is `application/problem+json` (RFC 9457) with a sentence in `detail`
 """
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, core: Core | None = None) -> FastAPI:
     settings = settings or get_settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        core = Core(settings)
+        nonlocal core
+        core = core or Core(settings)
         app.state.core = core
-        log.info("service started", extra={"data_dir": str(settings.data_dir), "auth": settings.api_key is not None,
+        log.info("service started", extra={"form": core.form, "database": "sqlite" if core.store.sqlite else "postgresql",
+                                           "schema": core.store.revision, "auth": settings.api_key is not None,
                                            "max_concurrent_jobs": settings.max_concurrent_jobs,
                                            "recovered": core.store.recovered})
         try:
@@ -50,8 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.info("service stopped")
 
     app = FastAPI(title="planshift", version=__version__, description=DESCRIPTION, lifespan=lifespan,
-                  generate_unique_id_function=lambda route: route.name)
-    app.state.metrics = Metrics()
+                  generate_unique_id_function=lambda route: route.name, redirect_slashes=False)
     app.dependency_overrides[get_settings] = lambda: settings
     problems.install(app)
 
@@ -66,20 +72,35 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if getattr(route, "methods", None)
     ]
 
-    # outermost first: every response (even a 413) gets a request id and is measured
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
-    app.add_middleware(RequestMiddleware, metrics=app.state.metrics)
+    # added innermost first: request id + metrics, then the key, then the body (limit, deadline)
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes,
+                       body_timeout_s=settings.body_timeout_s)
+    key = settings.api_key.get_secret_value() if settings.api_key is not None else None
+    app.add_middleware(AuthMiddleware, api_key=key)
+    app.add_middleware(RequestMiddleware)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
             schema.setdefault("components", {}).setdefault("schemas", {}).update(problems.openapi_components())
             apply_limits(schema, settings)
+            document_storage_errors(schema)
             app.openapi_schema = schema
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
+
+
+def document_storage_errors(schema: dict[str, Any]) -> None:
+    """Every /v1 route may meet an unreachable store (503); a write, a full one (507); a body, its deadline (408)."""
+    for path, ops in schema.get("paths", {}).items():
+        if not path.startswith("/v1/"):
+            continue
+        for method, op in ops.items():
+            codes = [503] + ([507] if method in ("post", "delete") else []) + ([408] if "requestBody" in op else [])
+            for code, entry in problems.problem_responses(*codes).items():
+                op.setdefault("responses", {}).setdefault(str(code), entry)
 
 
 def apply_limits(schema: dict[str, Any], settings: Settings) -> None:
@@ -106,17 +127,44 @@ def apply_limits(schema: dict[str, Any], settings: Settings) -> None:
         cap(comps["Scene"]["properties"]["objects"], settings.max_objects, "maxItems")
 
 
+def load_settings(**values: Any) -> Settings:
+    """Settings from the environment and ``values``; an invalid one is a StartupError naming it."""
+    from pydantic import ValidationError
+
+    try:
+        return Settings(**values)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        name = "PLANSHIFT_" + "_".join(str(p) for p in e.get("loc", ())).upper()
+        raise StartupError(f"{name}: {e.get('msg', 'invalid')}") from None
+
+
 def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None = None, **overrides: Any) -> None:
-    """Run the service under uvicorn until interrupted (one process: the job runner lives in it)."""
+    """Open the store, then run the service under uvicorn until interrupted.
+
+    Raises
+    ------
+    StartupError : the settings, the data directory, the database or the queue cannot be used
+        (one sentence; ``planshift serve`` prints it and exits 2).
+    """
     import uvicorn
+
+    from service import metrics
+    from service.http import protocol_class
 
     values = dict(overrides)
     if data_dir is not None:
         values["data_dir"] = Path(data_dir)
-    settings = Settings(**values)
+    settings = load_settings(**values)
     log_config = logs.config(settings.log_level, settings.log_format)
     logging.config.dictConfig(log_config)
-    uvicorn.run(
-        create_app(settings), host=host, port=port, log_config=log_config, access_log=False,
-        timeout_graceful_shutdown=10, server_header=False,
-    )
+    metrics.get()  # the multiprocess directory, before anything else imports prometheus_client
+    core = Core(settings)  # before the port is bound: a refusal is one line and exit 2, never a traceback
+    try:
+        uvicorn.run(
+            create_app(settings, core), host=host, port=port, log_config=log_config, access_log=False,
+            timeout_graceful_shutdown=10, server_header=False, timeout_keep_alive=settings.keep_alive_s,
+            http=protocol_class(settings.header_timeout_s),
+        )
+    finally:
+        core.close()

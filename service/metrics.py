@@ -1,12 +1,20 @@
-"""Prometheus metrics (text exposition format 0.0.4) without a client library, and the request middleware.
+"""Prometheus metrics through ``prometheus_client`` in its multiprocess mode, and the request middleware.
 
-Exposed at ``GET /metrics``:
+Every process of one server or worker (uvicorn's, an RQ worker's and the work horses it forks)
+writes its samples to files in ``PROMETHEUS_MULTIPROC_DIR`` (a fresh temporary directory unless the
+operator sets one); a scrape aggregates them with ``MultiProcessCollector``.  Several replicas or
+workers on one host may share the directory, and any one of them then reports them all; across
+hosts, Prometheus adds up its targets as usual.
+
+Exposed at ``GET /metrics`` (a worker: ``planshift worker --metrics-port N``):
 
 * ``planshift_http_request_duration_seconds`` histogram by ``method``, ``route`` (the route template,
   e.g. ``/v1/models/{model_id}``, so ids do not explode the label set) and ``status``;
-* ``planshift_jobs`` gauge by ``state`` (from the store: queued, running, succeeded, failed, cancelled);
-* ``planshift_models`` gauge by ``state``;
-* ``planshift_runner_jobs`` gauge by ``slot`` (``running``/``queued``) and the runner's limits.
+* ``planshift_learn_jobs_total`` counter by ``outcome`` and ``planshift_learn_job_duration_seconds``
+  (recorded where the job finishes: the server's runner or the worker);
+* ``planshift_jobs`` and ``planshift_models`` gauges by ``state``, read from the database at scrape
+  time (the same numbers on every replica);
+* ``planshift_runner_jobs`` gauge by ``slot`` (``running``/``queued``) and the limits.
 
 :class:`RequestMiddleware` (pure ASGI) gives each request an ``X-Request-ID``, times it, records the
 histogram and writes one structured access-log line (at DEBUG for a successful poll of a job or a health
@@ -14,12 +22,14 @@ route, ``POLLED_ROUTES``; at INFO otherwise).
 """
 from __future__ import annotations
 
+import atexit
 import logging
+import os
 import re
 import secrets
-import threading
+import shutil
+import tempfile
 import time
-from collections.abc import Iterable
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -27,93 +37,117 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 access_log = logging.getLogger("planshift.service.access")
 
 BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+LEARN_BUCKETS = (1.0, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0)
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 # Routes clients poll: a successful GET of one is logged at DEBUG, not INFO -- a learn job polled every
 # second wrote ~100 identical lines; its state changes are logged by the job runner (service/core.py).
 POLLED_ROUTES = frozenset({"/v1/jobs/{job_id}", "/healthz", "/readyz", "/metrics"})
+_DIR_ENV = "PROMETHEUS_MULTIPROC_DIR"
 
 
-def _escape(value: str) -> str:
-    return value.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
+def ensure_multiprocess_dir() -> str:
+    """The directory this process group's samples go to (made, and removed at exit, unless set)."""
+    d = os.environ.get(_DIR_ENV)
+    if d:
+        os.makedirs(d, exist_ok=True)
+        return d
+    d = tempfile.mkdtemp(prefix="planshift-metrics-")
+    os.environ[_DIR_ENV] = d
+    owner = os.getpid()
+    atexit.register(lambda: os.getpid() == owner and shutil.rmtree(d, ignore_errors=True))
+    return d
 
 
-def _labels(pairs: Iterable[tuple[str, str]]) -> str:
-    inner = ",".join(f'{k}="{_escape(v)}"' for k, v in pairs)
-    return "{" + inner + "}" if inner else ""
-
-
-def _num(x: float) -> str:
-    if x == float("inf"):
-        return "+Inf"
-    return repr(float(x)) if not float(x).is_integer() else str(int(x)) if abs(x) < 1e15 else repr(float(x))
-
-
-class Histogram:
-    def __init__(self, name: str, help_text: str, label_names: tuple[str, ...], buckets: tuple[float, ...] = BUCKETS):
-        self.name, self.help, self.label_names, self.buckets = name, help_text, label_names, buckets
-        self._lock = threading.Lock()
-        self._series: dict[tuple[str, ...], list[float]] = {}  # counts per bucket + [sum, count]
-
-    def observe(self, value: float, *labels: str) -> None:
-        with self._lock:
-            s = self._series.get(labels)
-            if s is None:
-                s = self._series[labels] = [0.0] * (len(self.buckets) + 2)
-            for i, b in enumerate(self.buckets):
-                if value <= b:
-                    s[i] += 1
-            s[-2] += value
-            s[-1] += 1
-
-    def render(self) -> list[str]:
-        lines = [f"# HELP {self.name} {self.help}", f"# TYPE {self.name} histogram"]
-        with self._lock:
-            items = sorted(self._series.items())
-        for labels, s in items:
-            base = list(zip(self.label_names, labels))
-            for i, b in enumerate(self.buckets):
-                lines.append(f"{self.name}_bucket{_labels(base + [('le', _num(b))])} {_num(s[i])}")
-            lines.append(f"{self.name}_bucket{_labels(base + [('le', '+Inf')])} {_num(s[-1])}")
-            lines.append(f"{self.name}_sum{_labels(base)} {repr(s[-2])}")
-            lines.append(f"{self.name}_count{_labels(base)} {_num(s[-1])}")
-        return lines
-
-
-def gauge(name: str, help_text: str, series: Iterable[tuple[dict[str, str], float]]) -> list[str]:
-    lines = [f"# HELP {name} {help_text}", f"# TYPE {name} gauge"]
-    lines += [f"{name}{_labels(sorted(labels.items()))} {_num(v)}" for labels, v in series]
-    return lines
-
-
-class Metrics:
-    """The process's metric registry."""
-
+class _Metrics:
     def __init__(self) -> None:
+        ensure_multiprocess_dir()  # before prometheus_client is imported: it picks its value class then
+        from prometheus_client import Counter, Histogram, values
+
+        if "MultiProcess" not in getattr(values.ValueClass, "__qualname__", ""):
+            raise RuntimeError("prometheus_client was imported before PROMETHEUS_MULTIPROC_DIR was set")
         self.request_duration = Histogram(
             "planshift_http_request_duration_seconds",
             "Time from request start to the end of the response body, by route template.",
-            ("method", "route", "status"),
+            ("method", "route", "status"), buckets=BUCKETS,
         )
+        self.learn_jobs = Counter("planshift_learn_jobs", "Learning jobs finished, by outcome.", ("outcome",))
+        self.learn_duration = Histogram("planshift_learn_job_duration_seconds",
+                                        "Wall time of learning jobs that finished.", buckets=LEARN_BUCKETS)
 
-    def render(self, *, job_counts: dict[str, int], model_counts: dict[str, int], runner: dict[str, int]) -> str:
-        lines: list[str] = []
-        lines += self.request_duration.render()
-        lines += gauge("planshift_jobs", "Learning jobs in the store, by state.",
-                       (({"state": k}, v) for k, v in sorted(job_counts.items())))
-        lines += gauge("planshift_models", "Models in the store, by state.",
-                       (({"state": k}, v) for k, v in sorted(model_counts.items())))
-        lines += gauge("planshift_runner_jobs", "Jobs held by this process's runner, by slot.",
-                       (({"slot": k}, v) for k, v in sorted(runner.items())))
-        return "\n".join(lines) + "\n"
+
+_metrics: _Metrics | None = None
+
+
+def get() -> _Metrics:
+    global _metrics
+    if _metrics is None:
+        _metrics = _Metrics()
+    return _metrics
+
+
+def learn_job_done(outcome: str, seconds: float | None) -> None:
+    m = get()
+    m.learn_jobs.labels(outcome).inc()
+    if seconds is not None:
+        m.learn_duration.observe(seconds)
+
+
+def _registry() -> Any:
+    from prometheus_client import CollectorRegistry
+    from prometheus_client.multiprocess import MultiProcessCollector
+
+    get()
+    registry = CollectorRegistry()
+    MultiProcessCollector(registry)
+    return registry
+
+
+class _StoreCollector:
+    """Jobs and models by state, and runner occupancy, read when scraped."""
+
+    def __init__(self, core: Any) -> None:
+        self.core = core
+
+    def collect(self) -> Any:
+        from prometheus_client.core import GaugeMetricFamily
+
+        jobs = GaugeMetricFamily("planshift_jobs", "Learning jobs in the store, by state.", labels=("state",))
+        for k, v in sorted(self.core.store.job_counts().items()):
+            jobs.add_metric((k,), v)
+        models = GaugeMetricFamily("planshift_models", "Models in the store, by state.", labels=("state",))
+        for k, v in sorted(self.core.store.model_counts().items()):
+            models.add_metric((k,), v)
+        runner = GaugeMetricFamily("planshift_runner_jobs", "Learning jobs running and queued, and the limits.",
+                                   labels=("slot",))
+        for k, v in sorted(self.core.runner_stats().items()):
+            runner.add_metric((k,), v)
+        return [jobs, models, runner]
+
+
+def render(core: Any) -> tuple[bytes, str]:
+    """The exposition text of every process in this group plus the store's gauges, and its content type."""
+    from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+    registry = _registry()
+    registry.register(_StoreCollector(core))
+    return generate_latest(registry), CONTENT_TYPE_LATEST
+
+
+def serve_worker_metrics(port: int | None) -> None:
+    """A worker's /metrics on ``port`` (prometheus_client's own HTTP server, in a thread)."""
+    if port is None:
+        return
+    from prometheus_client import start_http_server
+
+    start_http_server(port, registry=_registry())
 
 
 class RequestMiddleware:
     """Request id, latency histogram and one access-log line per HTTP request."""
 
-    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
-        self.metrics = metrics
+        self.histogram = get().request_duration
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -139,7 +173,7 @@ class RequestMiddleware:
             elapsed = time.perf_counter() - start
             route = scope.get("route")
             template = getattr(route, "path", None) or "<unmatched>"
-            self.metrics.request_duration.observe(elapsed, scope["method"], template, str(status[0]))
+            self.histogram.labels(scope["method"], template, str(status[0])).observe(elapsed)
             polled = scope["method"] in ("GET", "HEAD") and status[0] < 400 and template in POLLED_ROUTES
             access_log.log(
                 logging.DEBUG if polled else logging.INFO,

@@ -106,6 +106,7 @@ _DEFAULT_DETAIL = {
     404: "There is no such resource.",
     405: "This method is not allowed on this route.",
     406: "The service cannot produce a representation the request accepts.",
+    408: "The request body did not arrive in time.",
     413: "The request body is too large.",
     415: "The request body must be application/json.",
     429: "Too many requests; retry later.",
@@ -181,7 +182,19 @@ async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
 
 
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    from service import db
+
     rid = getattr(request.state, "request_id", None)
+    if db.is_disk_full(exc):
+        log.error("storage full", exc_info=(type(exc), exc, exc.__traceback__), extra={"request_id": rid})
+        core = getattr(request.app.state, "core", None)
+        if core is not None:
+            err = core.storage_full()
+            return await _service_error(request, err)
+    if db.is_unreachable(exc):
+        log.error("database unreachable", exc_info=(type(exc), exc, exc.__traceback__), extra={"request_id": rid})
+        return problem_response(request, 503, "The database is not reachable; retry later.", slug="store-unavailable",
+                                headers={"Retry-After": "5"})
     log.error(
         "unhandled error", exc_info=(type(exc), exc, exc.__traceback__), extra={"request_id": rid, "path": request.url.path}
     )
@@ -225,8 +238,10 @@ _DESCRIPTIONS = {
     413: "The request body is larger than the service's limit.",
     422: "A field is invalid (wrong type, out of range, NaN/inf, over a limit), or the planner refuses the target.",
     429: "Too many learning jobs or rollouts at once; see Retry-After.",
+    408: "The request body did not arrive within the service's time limit (PLANSHIFT_BODY_TIMEOUT_S).",
     500: "An internal error (never caused by bad input); quote request_id.",
-    503: "The store is not reachable.",
+    503: "The database or the job queue is not reachable, or (/readyz) the storage is full; see Retry-After.",
+    507: "The service's storage is full; nothing was stored.",
 }
 
 
@@ -238,7 +253,7 @@ def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
             "description": _DESCRIPTIONS.get(code, phrase(code)),
             "content": {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}},
         }
-        if code == 429:
+        if code in (429, 503, 507):
             entry["headers"] = {"Retry-After": {"description": "Seconds to wait.", "schema": {"type": "integer"}}}
         if code == 401:
             entry["headers"] = {"WWW-Authenticate": {"description": "Bearer.", "schema": {"type": "string"}}}

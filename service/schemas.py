@@ -10,13 +10,27 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 from pydantic_core import PydanticCustomError
 
 from planshift import SceneError
 from planshift import PRESETS, Scene, load_scene
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+def _integral(v: Any) -> Any:
+    """A float with no fractional part is that integer (JSON Schema's ``integer`` counts 1.0 as one).
+
+    Booleans and strings stay refused (strict mode), as do 1.5 and NaN.
+    """
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    return v
+
+
+#: An integer field: what the schema calls ``integer``, 1 and 1.0 alike.
+Integer = Annotated[int, BeforeValidator(_integral)]
 Index = Annotated[str, Field(pattern=r"^(0|[1-9][0-9]{0,2})$")]
 Id = Annotated[str, Field(max_length=64, examples=["mdl_0123456789abcdef01234567"])]
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
@@ -60,11 +74,11 @@ class Budget(_Strict):
     """Steps of each phase of the learning protocol; unset keys take the library's defaults."""
 
     # ge: planshift's Budget.LIMITS (mode discovery's warm-up needs 300 babbling steps)
-    babble_steps: Annotated[int, Field(ge=300, le=1_000_000)] | None = Field(None, description="Phase 1: random babbling.")
-    explore2_steps: Annotated[int, Field(ge=0, le=1_000_000)] | None = Field(
+    babble_steps: Annotated[Integer, Field(ge=300, le=1_000_000)] | None = Field(None, description="Phase 1: random babbling.")
+    explore2_steps: Annotated[Integer, Field(ge=0, le=1_000_000)] | None = Field(
         None, description="Phase 3: exploration of mode 2 with mode keeping."
     )
-    explore3_steps: Annotated[int, Field(ge=0, le=1_000_000)] | None = Field(
+    explore3_steps: Annotated[Integer, Field(ge=0, le=1_000_000)] | None = Field(
         None, description="Phase 5: exploration of modes 2 and 3."
     )
 
@@ -76,7 +90,7 @@ class ModelCreate(_Strict):
         description="A preset name ('paper') or a full scene (see `planshift scene show paper`).",
         examples=["paper"],
     )
-    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = Field(0, description="Makes learning reproducible.")
+    seed: Annotated[Integer, Field(ge=0, le=2**31 - 1)] = Field(0, description="Makes learning reproducible.")
     budget: Budget | None = None
 
     @field_validator("scene", mode="before")
@@ -119,14 +133,14 @@ class JobPublic(_Public):
 
 class ModelBrief(_Public):
     id: str
-    state: Literal["learning", "ready", "failed", "cancelled"]
+    state: Literal["learning", "ready", "failed", "cancelled", "corrupt"]
     scene_name: str
     seed: int
     budget: dict[str, Any] | None
     job_id: str
     checksum: str | None = Field(description="SHA-256 of the stored artifact (verified on every load).")
     size_bytes: int | None
-    error: str | None
+    error: str | None = Field(description="Why learning failed, or (state 'corrupt') what is wrong with the artifact.")
     created_at: float
     updated_at: float
 
@@ -187,8 +201,8 @@ class RolloutCreate(_Strict):
     """Run a plan closed-loop in the service's own DART world."""
 
     target: Target
-    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = Field(0, description="Seeds the world's reset.")
-    max_steps: Annotated[int, Field(ge=1, le=100_000)] | None = Field(
+    seed: Annotated[Integer, Field(ge=0, le=2**31 - 1)] = Field(0, description="Seeds the world's reset.")
+    max_steps: Annotated[Integer, Field(ge=1, le=100_000)] | None = Field(
         None, description="Stop after this many control steps (at most the service's limit)."
     )
 
@@ -210,5 +224,6 @@ class Health(_Public):
 
 class Ready(Health):
     models: int
+    models_corrupt: int = Field(description="Models whose stored artifact failed its checksum (state 'corrupt').")
     jobs_running: int
     jobs_queued: int

@@ -1,20 +1,25 @@
-"""Persistent state of the service: SQLite metadata and content-addressed artifact files.
+"""Persistent state of the service: jobs, models, plans, the closed loop's state and the model artifacts,
+all in one database (SQLite in the data directory, or PostgreSQL) that every process can reach.
 
-Knows nothing of HTTP.  Layout of the data directory::
+Knows nothing of HTTP.  Tables in :mod:`service.db`; migrations in ``service/migrations``.
 
-    DATA_DIR/planshift.sqlite3          metadata (WAL journal, synchronous=FULL)
-    DATA_DIR/artifacts/ab/abcdef....bin one file per distinct model, named by its SHA-256
-    DATA_DIR/tmp/                       temp files of artifacts being written
+Why artifacts are rows, not files on a shared volume
+----------------------------------------------------
+API replicas and workers may run on different machines.  A model artifact (a few MB) stored as a
+content-addressed row is reachable wherever the database is, with no second shared system to
+deploy, back up and keep consistent; and it is written in the *same transaction* as the model row
+that names it, so there is never a row without its artifact, nor an artifact left half-written: a
+crash before the commit leaves nothing, after it leaves both.  The SHA-256 is recomputed on every
+read; bytes that do not match are never served (:class:`ArtifactCorruptError`) and the model is
+marked ``corrupt``.
 
-Durability rules
-----------------
-* An artifact is written to ``tmp/``, fsynced, renamed to its content-addressed path and the
-  directory fsynced **before** the row that names it is committed.  A crash in between leaves
-  an unreferenced file (removed at the next start), never a row without its file.
-* Reading an artifact recomputes its SHA-256 and refuses a file that does not match
-  (:class:`ArtifactCorruptError`): a half-written or tampered artifact is never served.
-* On open, jobs left ``queued``/``running`` by a process that died are marked ``failed``
-  with error ``interrupted`` (and their models ``failed``); stray temp files are deleted.
+Recovery
+--------
+A server with the in-process runner (no queue) owns the jobs it started (``runner = 'local'``); on
+open it marks the ones a dead predecessor left ``queued``/``running`` as ``failed`` with error
+``interrupted``.  Only one such server runs per database: SQLite's data directory is locked
+(:mod:`service.lock`), on PostgreSQL a session advisory lock is held.  Jobs of the queue form
+(``runner = 'rq'``) are RQ's to recover (:mod:`service.queue`).
 """
 from __future__ import annotations
 
@@ -23,8 +28,6 @@ import json
 import math
 import os
 import secrets
-import sqlite3
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -32,53 +35,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-SCHEMA_VERSION = 1
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection, Engine
+
+from service import db
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
-MODEL_STATES = ("learning", "ready", "failed", "cancelled")
+MODEL_STATES = ("learning", "ready", "failed", "cancelled", "corrupt")
 ACTIVE_JOB_STATES = ("queued", "running")
 
 INTERRUPTED = "interrupted"
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS models (
-    id          TEXT PRIMARY KEY,
-    state       TEXT NOT NULL,
-    scene       TEXT NOT NULL,
-    scene_name  TEXT NOT NULL,
-    seed        INTEGER NOT NULL,
-    budget      TEXT,
-    job_id      TEXT NOT NULL,
-    sha256      TEXT,
-    size        INTEGER,
-    summary     TEXT,
-    error       TEXT,
-    created_at  REAL NOT NULL,
-    updated_at  REAL NOT NULL
-);
-CREATE TABLE IF NOT EXISTS jobs (
-    id          TEXT PRIMARY KEY,
-    model_id    TEXT NOT NULL,
-    state       TEXT NOT NULL,
-    progress    REAL NOT NULL DEFAULT 0,
-    stage       TEXT,
-    error       TEXT,
-    worker_pid  INTEGER,
-    created_at  REAL NOT NULL,
-    started_at  REAL,
-    finished_at REAL
-);
-CREATE TABLE IF NOT EXISTS plans (
-    id          TEXT PRIMARY KEY,
-    model_id    TEXT NOT NULL,
-    request     TEXT NOT NULL,
-    plan        TEXT NOT NULL,
-    created_at  REAL NOT NULL
-);
-CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state);
-CREATE INDEX IF NOT EXISTS plans_model ON plans(model_id);
-CREATE INDEX IF NOT EXISTS models_sha ON models(sha256);
-"""
 
 
 class StoreError(Exception):
@@ -93,8 +59,16 @@ class ConflictError(StoreError):
     """The row is in a state that does not allow the operation."""
 
 
+class QueueFullError(StoreError):
+    """As many learning jobs are active as the service allows."""
+
+    def __init__(self, running: int, queued: int) -> None:
+        super().__init__(f"{running} jobs are running and {queued} are queued")
+        self.running, self.queued = running, queued
+
+
 class ArtifactCorruptError(StoreError):
-    """An artifact file is missing or its content does not match its SHA-256."""
+    """An artifact is missing or its content does not match its SHA-256."""
 
 
 @dataclass(frozen=True)
@@ -123,6 +97,7 @@ class JobRow:
     stage: str | None
     error: str | None
     worker_pid: int | None
+    runner: str
     created_at: float
     started_at: float | None
     finished_at: float | None
@@ -163,220 +138,170 @@ def finite_json(obj: Any) -> Any:
     return obj
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+M, J, P, S, A = db.models, db.jobs, db.plans, db.plan_states, db.artifacts
+
+
+def _model_row(r: sa.Row) -> ModelRow:
+    d = dict(r._mapping)
+    d["scene"] = json.loads(d["scene"])
+    d["budget"] = None if d["budget"] is None else json.loads(d["budget"])
+    d["summary"] = None if d["summary"] is None else json.loads(d["summary"])
+    return ModelRow(**d)
 
 
 class Store:
-    """Thread-safe access to the metadata database and the artifact files."""
+    """Access to the database; thread-safe (one SQLAlchemy engine, a connection per operation)."""
 
-    def __init__(self, data_dir: str | os.PathLike[str]) -> None:
+    def __init__(self, data_dir: str | os.PathLike[str], url: str | None = None) -> None:
         self.data_dir = Path(data_dir)
-        self.artifact_dir = self.data_dir / "artifacts"
-        self.tmp_dir = self.data_dir / "tmp"
-        self.db_path = self.data_dir / "planshift.sqlite3"
-        self._lock = threading.RLock()
-        self._conn: sqlite3.Connection | None = None
+        self.url = db.normalise_url(url) if url else db.default_url(self.data_dir)
+        self.sqlite = db.is_sqlite(self.url)
+        self._engine: Engine | None = None
         self.recovered: dict[str, int] = {}
+        self.revision = ""
 
     # ------------------------------------------------------------------ lifecycle
-    def open(self) -> "Store":
-        """Create the layout if needed, recover from a previous crash, and connect."""
-        for d in (self.data_dir, self.artifact_dir, self.tmp_dir):
-            d.mkdir(parents=True, exist_ok=True)
-        conn = sqlite3.connect(self.db_path, isolation_level=None, check_same_thread=False, timeout=30)
-        conn.row_factory = sqlite3.Row
-        mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-        if str(mode).lower() != "wal":
-            raise StoreError(f"SQLite refused WAL journal mode (got {mode!r}) on {self.db_path}")
-        conn.execute("PRAGMA synchronous=FULL")
-        conn.execute("PRAGMA foreign_keys=ON")
-        version = conn.execute("PRAGMA user_version").fetchone()[0]
-        if version not in (0, SCHEMA_VERSION):
-            conn.close()
-            raise StoreError(f"{self.db_path} has schema version {version}; this service knows {SCHEMA_VERSION}")
-        conn.executescript(_SCHEMA)
-        conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-        self._conn = conn
-        self.recovered = self.recover()
+    def open(self, *, recover: bool = True) -> "Store":
+        """Connect, migrate to the newest schema and (``recover``) fail jobs a dead local runner left."""
+        if self.sqlite:
+            self.data_dir.mkdir(parents=True, exist_ok=True)
+        self._engine = db.make_engine(self.url)
+        try:
+            self.revision = db.migrate(self._engine, self.data_dir if self.sqlite else None)
+        except db.SchemaError as exc:
+            self.close()
+            raise StoreError(str(exc)) from None
+        except BaseException:
+            self.close()
+            raise
+        if recover:
+            self.recovered = self.recover()
         return self
 
     def close(self) -> None:
-        with self._lock:
-            if self._conn is not None:
-                self._conn.close()
-                self._conn = None
+        if self._engine is not None:
+            self._engine.dispose()
+            self._engine = None
 
     @property
-    def conn(self) -> sqlite3.Connection:
-        if self._conn is None:
+    def engine(self) -> Engine:
+        if self._engine is None:
             raise StoreError("store is not open")
-        return self._conn
+        return self._engine
 
     @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
-        """One write transaction (BEGIN IMMEDIATE ... COMMIT), rolled back on any error."""
-        with self._lock:
-            conn = self.conn
-            conn.execute("BEGIN IMMEDIATE")
-            try:
-                yield conn
-            except BaseException:
-                conn.execute("ROLLBACK")
-                raise
-            conn.execute("COMMIT")
+    def _tx(self) -> Iterator[Connection]:
+        """One write transaction, committed at the end, rolled back on any error."""
+        with self.engine.begin() as conn:
+            yield conn
+
+    @contextmanager
+    def _read(self) -> Iterator[Connection]:
+        with self.engine.connect() as conn:
+            yield conn.execution_options(planshift_read=True)
+
+    def forget_after_fork(self) -> None:
+        """In a forked child: drop the parent's pooled connections without closing them (they are the parent's)."""
+        if self._engine is not None:
+            self._engine.dispose(close=False)
+            self._engine = None
 
     def ping(self) -> None:
-        """Raise if the database cannot be read or the data directory cannot be written."""
-        with self._lock:
-            self.conn.execute("SELECT count(*) FROM models").fetchone()
-        probe = self.tmp_dir / f".ready-{os.getpid()}-{threading.get_ident()}"
-        probe.write_bytes(b"")
-        probe.unlink()
+        """Raise if the database cannot be read."""
+        with self._read() as c:
+            c.execute(sa.select(sa.func.count()).select_from(M)).scalar_one()
 
     def recover(self) -> dict[str, int]:
-        """Fail jobs a dead process left active, delete temp files and unreferenced artifacts."""
+        """Fail the local jobs a dead process left active (the caller holds the local-runner lock)."""
         now = time.time()
         with self._tx() as c:
-            rows = c.execute(
-                "SELECT id, model_id FROM jobs WHERE state IN ('queued','running')"
-            ).fetchall()
+            rows = c.execute(sa.select(J.c.id, J.c.model_id).where(
+                J.c.state.in_(ACTIVE_JOB_STATES), J.c.runner == "local")).all()
             for r in rows:
-                c.execute(
-                    "UPDATE jobs SET state='failed', error=?, finished_at=?, worker_pid=NULL WHERE id=?",
-                    (INTERRUPTED, now, r["id"]),
-                )
-                c.execute(
-                    "UPDATE models SET state='failed', error=?, updated_at=? WHERE id=? AND state='learning'",
-                    (INTERRUPTED, now, r["model_id"]),
-                )
-        temps = 0
-        for p in self.tmp_dir.iterdir():
-            if p.is_file():
-                p.unlink(missing_ok=True)
-                temps += 1
-        with self._lock:
-            referenced = {r[0] for r in self.conn.execute("SELECT sha256 FROM models WHERE sha256 IS NOT NULL")}
-        orphans = 0
-        for p in self.artifact_dir.glob("*/*"):
-            if p.is_file() and p.stem not in referenced:
-                p.unlink(missing_ok=True)
-                orphans += 1
-        return {"interrupted_jobs": len(rows), "temp_files": temps, "orphan_artifacts": orphans}
+                c.execute(J.update().where(J.c.id == r.id).values(
+                    state="failed", error=INTERRUPTED, finished_at=now, worker_pid=None))
+                c.execute(M.update().where(M.c.id == r.model_id, M.c.state == "learning").values(
+                    state="failed", error=INTERRUPTED, updated_at=now))
+        return {"interrupted_jobs": len(rows)}
 
     # ------------------------------------------------------------------ artifacts
-    def artifact_path(self, sha256: str) -> Path:
-        return self.artifact_dir / sha256[:2] / f"{sha256}.bin"
-
-    def put_artifact(self, data: bytes) -> str:
-        """Write ``data`` durably to its content-addressed path; return its SHA-256.
-
-        temp file -> fsync -> rename -> fsync directory.  Writing the same bytes twice is a no-op
-        the second time (same content, same name).
-        """
-        sha = hashlib.sha256(data).hexdigest()
-        final = self.artifact_path(sha)
-        if final.is_file() and self._file_sha(final) == sha:
-            return sha
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.tmp_dir / f"{sha}.{secrets.token_hex(4)}.tmp"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            view = memoryview(data)
-            while view:
-                n = os.write(fd, view)
-                view = view[n:]
-            os.fsync(fd)
-        except BaseException:
-            os.close(fd)
-            tmp.unlink(missing_ok=True)
-            raise
-        os.close(fd)
-        os.replace(tmp, final)
-        _fsync_dir(final.parent)
-        return sha
-
-    @staticmethod
-    def _file_sha(path: Path) -> str:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-        return h.hexdigest()
-
     def read_artifact(self, sha256: str) -> bytes:
         """The artifact's bytes, after checking they hash to ``sha256``."""
-        path = self.artifact_path(sha256)
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise ArtifactCorruptError(f"artifact {sha256[:12]} is missing from the data directory") from None
+        with self._read() as c:
+            data = c.execute(sa.select(A.c.data).where(A.c.sha256 == sha256)).scalar_one_or_none()
+        if data is None:
+            raise ArtifactCorruptError(f"artifact {sha256[:12]} is missing from the store")
+        data = bytes(data)
         if hashlib.sha256(data).hexdigest() != sha256:
-            raise ArtifactCorruptError(f"artifact {sha256[:12]} does not match its checksum (truncated or tampered)")
+            raise ArtifactCorruptError(f"artifact {sha256[:12]} does not match its checksum (truncated or altered)")
         return data
 
     # ------------------------------------------------------------------ models + jobs
     def create_learning(
-        self, *, scene: dict[str, Any], scene_name: str, seed: int, budget: dict[str, Any] | None
+        self, *, scene: dict[str, Any], scene_name: str, seed: int, budget: dict[str, Any] | None,
+        runner: str = "local", max_running: int | None = None, max_queued: int | None = None,
     ) -> tuple[ModelRow, JobRow]:
-        """A model in state ``learning`` and its ``queued`` job, in one transaction."""
+        """A model in state ``learning`` and its ``queued`` job, in one transaction.
+
+        With ``max_running``/``max_queued``, refuses (:class:`QueueFullError`) when the database already
+        holds that many active jobs: counted and inserted under one lock, so that replicas together
+        keep the bound.
+        """
         now = time.time()
         model_id, job_id = new_id("mdl"), new_id("job")
         with self._tx() as c:
-            c.execute(
-                "INSERT INTO models (id, state, scene, scene_name, seed, budget, job_id, created_at, updated_at)"
-                " VALUES (?, 'learning', ?, ?, ?, ?, ?, ?, ?)",
-                (model_id, dumps(scene), scene_name, seed, None if budget is None else dumps(budget), job_id, now, now),
-            )
-            c.execute(
-                "INSERT INTO jobs (id, model_id, state, progress, stage, created_at) VALUES (?, ?, 'queued', 0, 'queued', ?)",
-                (job_id, model_id, now),
-            )
+            if max_running is not None and max_queued is not None:
+                db.serialize(c)
+                counts = dict(c.execute(sa.select(J.c.state, sa.func.count()).where(
+                    J.c.state.in_(ACTIVE_JOB_STATES)).group_by(J.c.state)).all())
+                running, queued = counts.get("running", 0), counts.get("queued", 0)
+                if running + queued >= max_running + max_queued:
+                    raise QueueFullError(running, queued)
+            c.execute(M.insert().values(
+                id=model_id, state="learning", scene=dumps(scene), scene_name=scene_name, seed=seed,
+                budget=None if budget is None else dumps(budget), job_id=job_id, created_at=now, updated_at=now))
+            c.execute(J.insert().values(id=job_id, model_id=model_id, state="queued", progress=0.0, stage="queued",
+                                        runner=runner, created_at=now))
         return self.get_model(model_id), self.get_job(job_id)
 
     def discard_learning(self, model_id: str) -> None:
         """Undo :meth:`create_learning` (the job could not be queued after all)."""
         with self._tx() as c:
-            c.execute("DELETE FROM jobs WHERE model_id=?", (model_id,))
-            c.execute("DELETE FROM models WHERE id=?", (model_id,))
+            c.execute(J.delete().where(J.c.model_id == model_id))
+            c.execute(M.delete().where(M.c.id == model_id))
 
-    def job_started(self, job_id: str, pid: int | None) -> None:
+    def job_started(self, job_id: str, pid: int | None) -> bool:
+        """Mark a queued job running; False if it is no longer queued (cancelled meanwhile)."""
         with self._tx() as c:
-            c.execute(
-                "UPDATE jobs SET state='running', stage='starting', started_at=?, worker_pid=? WHERE id=? AND state='queued'",
-                (time.time(), pid, job_id),
-            )
+            n = c.execute(J.update().where(J.c.id == job_id, J.c.state == "queued").values(
+                state="running", stage="starting", started_at=time.time(), worker_pid=pid)).rowcount
+        return n == 1
 
     def job_progress(self, job_id: str, stage: str, fraction: float) -> None:
         fraction = min(1.0, max(0.0, fraction)) if math.isfinite(fraction) else 0.0
         with self._tx() as c:
-            c.execute(
-                "UPDATE jobs SET stage=?, progress=? WHERE id=? AND state='running'",
-                (stage[:200], fraction, job_id),
-            )
+            c.execute(J.update().where(J.c.id == job_id, J.c.state == "running").values(
+                stage=stage[:200], progress=fraction))
 
-    def job_succeeded(self, job_id: str, *, sha256: str, size: int, summary: dict[str, Any]) -> None:
-        """Commit a finished model.  The artifact must already be durable (:meth:`put_artifact`)."""
-        if not self.artifact_path(sha256).is_file():
-            raise ArtifactCorruptError(f"artifact {sha256[:12]} was not written before its row")
+    def job_succeeded(self, job_id: str, *, data: bytes, summary: dict[str, Any]) -> str | None:
+        """Store the learned model's bytes and mark its job and model done, in one transaction.
+
+        Returns the artifact's SHA-256, or None when the job was no longer active (cancelled or failed
+        meanwhile: the result is dropped and nothing is written).
+        """
+        sha = hashlib.sha256(data).hexdigest()
         now = time.time()
         with self._tx() as c:
-            job = c.execute("SELECT model_id, state FROM jobs WHERE id=?", (job_id,)).fetchone()
-            if job is None or job["state"] not in ACTIVE_JOB_STATES:
-                return  # cancelled or failed in the meantime: the result is dropped
-            c.execute(
-                "UPDATE jobs SET state='succeeded', progress=1, stage='done', finished_at=?, worker_pid=NULL"
-                " WHERE id=?",
-                (now, job_id),
-            )
-            c.execute(
-                "UPDATE models SET state='ready', sha256=?, size=?, summary=?, updated_at=? WHERE id=?",
-                (sha256, size, dumps(finite_json(summary)), now, job["model_id"]),
-            )
+            job = c.execute(sa.select(J.c.model_id, J.c.state).where(J.c.id == job_id)).one_or_none()
+            if job is None or job.state not in ACTIVE_JOB_STATES:
+                return None
+            if c.execute(sa.select(A.c.sha256).where(A.c.sha256 == sha)).scalar_one_or_none() is None:
+                c.execute(A.insert().values(sha256=sha, size=len(data), data=data, created_at=now))
+            c.execute(J.update().where(J.c.id == job_id).values(
+                state="succeeded", progress=1.0, stage="done", finished_at=now, worker_pid=None))
+            c.execute(M.update().where(M.c.id == job.model_id).values(
+                state="ready", sha256=sha, size=len(data), summary=dumps(finite_json(summary)), updated_at=now))
+        return sha
 
     def job_finished_badly(self, job_id: str, *, state: str, error: str | None) -> bool:
         """Mark an active job ``failed`` or ``cancelled`` (and its model alike); False if it was not active."""
@@ -384,125 +309,145 @@ class Store:
             raise ValueError(state)
         now = time.time()
         with self._tx() as c:
-            job = c.execute("SELECT model_id, state FROM jobs WHERE id=?", (job_id,)).fetchone()
-            if job is None or job["state"] not in ACTIVE_JOB_STATES:
+            job = c.execute(sa.select(J.c.model_id).where(
+                J.c.id == job_id, J.c.state.in_(ACTIVE_JOB_STATES))).one_or_none()
+            if job is None:
                 return False
-            c.execute(
-                "UPDATE jobs SET state=?, error=?, finished_at=?, worker_pid=NULL WHERE id=?",
-                (state, error, now, job_id),
-            )
-            c.execute(
-                "UPDATE models SET state=?, error=?, updated_at=? WHERE id=? AND state='learning'",
-                (state, error, now, job["model_id"]),
-            )
+            c.execute(J.update().where(J.c.id == job_id).values(
+                state=state, error=error, finished_at=now, worker_pid=None))
+            c.execute(M.update().where(M.c.id == job.model_id, M.c.state == "learning").values(
+                state=state, error=error, updated_at=now))
         return True
 
+    def mark_corrupt(self, model_id: str, sha256: str, reason: str) -> None:
+        """A ready model whose artifact failed its checksum: state ``corrupt`` with the reason."""
+        with self._tx() as c:
+            c.execute(M.update().where(M.c.id == model_id, M.c.sha256 == sha256, M.c.state == "ready").values(
+                state="corrupt", error=reason[:2000], updated_at=time.time()))
+
     def get_job(self, job_id: str) -> JobRow:
-        with self._lock:
-            r = self.conn.execute("SELECT * FROM jobs WHERE id=?", (job_id,)).fetchone()
+        with self._read() as c:
+            r = c.execute(sa.select(J).where(J.c.id == job_id)).one_or_none()
         if r is None:
             raise NotFoundError(f"no job with id {job_id!r}")
-        return JobRow(**dict(r))
+        return JobRow(**r._mapping)
 
     def get_model(self, model_id: str) -> ModelRow:
-        with self._lock:
-            r = self.conn.execute("SELECT * FROM models WHERE id=?", (model_id,)).fetchone()
+        with self._read() as c:
+            r = c.execute(sa.select(M).where(M.c.id == model_id)).one_or_none()
         if r is None:
             raise NotFoundError(f"no model with id {model_id!r}")
-        return self._model_row(r)
-
-    @staticmethod
-    def _model_row(r: sqlite3.Row) -> ModelRow:
-        d = dict(r)
-        d["scene"] = json.loads(d["scene"])
-        d["budget"] = None if d["budget"] is None else json.loads(d["budget"])
-        d["summary"] = None if d["summary"] is None else json.loads(d["summary"])
-        return ModelRow(**d)
+        return _model_row(r)
 
     def list_models(self, *, limit: int = 50, offset: int = 0, state: str | None = None) -> tuple[list[ModelRow], int]:
-        where, args = ("WHERE state=?", [state]) if state else ("", [])
-        with self._lock:
-            total = self.conn.execute(f"SELECT count(*) FROM models {where}", args).fetchone()[0]
-            rows = self.conn.execute(
-                f"SELECT * FROM models {where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?", [*args, limit, offset]
-            ).fetchall()
-        return [self._model_row(r) for r in rows], total
+        where = [M.c.state == state] if state else []
+        with self._read() as c:
+            total = c.execute(sa.select(sa.func.count()).select_from(M).where(*where)).scalar_one()
+            rows = c.execute(sa.select(M).where(*where).order_by(M.c.created_at.desc(), M.c.id)
+                             .limit(limit).offset(offset)).all()
+        return [_model_row(r) for r in rows], total
 
     def delete_model(self, model_id: str) -> None:
         """Delete a model that is not learning, its plans, and its artifact if no other model shares it."""
         with self._tx() as c:
-            r = c.execute("SELECT state, sha256 FROM models WHERE id=?", (model_id,)).fetchone()
+            r = c.execute(sa.select(M.c.state, M.c.sha256).where(M.c.id == model_id)).one_or_none()
             if r is None:
                 raise NotFoundError(f"no model with id {model_id!r}")
-            if r["state"] == "learning":
+            if r.state == "learning":
                 raise ConflictError(f"model {model_id} is still learning; cancel its job first")
-            c.execute("DELETE FROM plans WHERE model_id=?", (model_id,))
-            c.execute("DELETE FROM models WHERE id=?", (model_id,))
-            sha = r["sha256"]
-            shared = sha is not None and c.execute(
-                "SELECT 1 FROM models WHERE sha256=? LIMIT 1", (sha,)
-            ).fetchone() is not None
-        # after the commit: a crash here leaves an orphan file that the next start removes
-        if sha is not None and not shared:
-            self.artifact_path(sha).unlink(missing_ok=True)
+            plan_ids = sa.select(P.c.id).where(P.c.model_id == model_id)
+            c.execute(S.delete().where(S.c.plan_id.in_(plan_ids)))
+            c.execute(P.delete().where(P.c.model_id == model_id))
+            c.execute(M.delete().where(M.c.id == model_id))
+            if r.sha256 is not None and c.execute(
+                    sa.select(M.c.id).where(M.c.sha256 == r.sha256).limit(1)).first() is None:
+                c.execute(A.delete().where(A.c.sha256 == r.sha256))
 
     def job_counts(self) -> dict[str, int]:
-        with self._lock:
-            rows = self.conn.execute("SELECT state, count(*) FROM jobs GROUP BY state").fetchall()
+        with self._read() as c:
+            rows = c.execute(sa.select(J.c.state, sa.func.count()).group_by(J.c.state)).all()
         counts = dict.fromkeys(JOB_STATES, 0)
         counts.update({r[0]: r[1] for r in rows})
         return counts
 
     def model_counts(self) -> dict[str, int]:
-        with self._lock:
-            rows = self.conn.execute("SELECT state, count(*) FROM models GROUP BY state").fetchall()
+        with self._read() as c:
+            rows = c.execute(sa.select(M.c.state, sa.func.count()).group_by(M.c.state)).all()
         counts = dict.fromkeys(MODEL_STATES, 0)
         counts.update({r[0]: r[1] for r in rows})
         return counts
+
+    def active_jobs(self, runner: str) -> list[JobRow]:
+        with self._read() as c:
+            rows = c.execute(sa.select(J).where(J.c.state.in_(ACTIVE_JOB_STATES), J.c.runner == runner)).all()
+        return [JobRow(**r._mapping) for r in rows]
 
     # ------------------------------------------------------------------ plans
     def create_plan(self, *, model_id: str, request: dict[str, Any], plan: dict[str, Any]) -> PlanRow:
         plan_id = new_id("pln")
         with self._tx() as c:
-            if c.execute("SELECT 1 FROM models WHERE id=? AND state='ready'", (model_id,)).fetchone() is None:
+            if c.execute(sa.select(M.c.id).where(M.c.id == model_id, M.c.state == "ready")).first() is None:
                 raise ConflictError(f"model {model_id} is no longer ready")
-            c.execute(
-                "INSERT INTO plans (id, model_id, request, plan, created_at) VALUES (?, ?, ?, ?, ?)",
-                (plan_id, model_id, dumps(request), dumps(finite_json(plan)), time.time()),
-            )
+            c.execute(P.insert().values(id=plan_id, model_id=model_id, request=dumps(request),
+                                        plan=dumps(finite_json(plan)), created_at=time.time()))
         return self.get_plan(plan_id)
 
     def get_plan(self, plan_id: str) -> PlanRow:
-        with self._lock:
-            r = self.conn.execute("SELECT * FROM plans WHERE id=?", (plan_id,)).fetchone()
+        with self._read() as c:
+            r = c.execute(sa.select(P).where(P.c.id == plan_id)).one_or_none()
         if r is None:
             raise NotFoundError(f"no plan with id {plan_id!r}")
-        d = dict(r)
+        d = dict(r._mapping)
         d["request"] = json.loads(d["request"])
         d["plan"] = json.loads(d["plan"])
         return PlanRow(**d)
 
+    def get_plan_state(self, plan_id: str) -> tuple[int, dict[str, Any] | None]:
+        """(number of steps taken, the controller's state after the last one); (0, None) before the first."""
+        with self._read() as c:
+            r = c.execute(sa.select(S.c.version, S.c.state).where(S.c.plan_id == plan_id)).one_or_none()
+        return (0, None) if r is None else (int(r.version), json.loads(r.state))
+
+    def save_plan_state(self, plan_id: str, version: int, state: dict[str, Any]) -> bool:
+        """Store the state after step ``version + 1``; False when another step got there first."""
+        text, now = dumps(state), time.time()
+        with self._tx() as c:
+            if version == 0:
+                if c.execute(sa.select(S.c.plan_id).where(S.c.plan_id == plan_id)).first() is not None:
+                    return False
+                try:
+                    with c.begin_nested():
+                        c.execute(S.insert().values(plan_id=plan_id, version=1, state=text, updated_at=now))
+                except sa.exc.IntegrityError:
+                    return False
+                return True
+            n = c.execute(S.update().where(S.c.plan_id == plan_id, S.c.version == version).values(
+                version=version + 1, state=text, updated_at=now)).rowcount
+        return n == 1
+
     # ------------------------------------------------------------------ inspection (tests, operators)
     def snapshot(self) -> dict[str, Any]:
-        """Every row and every artifact file name: to check that a bad request changed nothing."""
-        with self._lock:
-            tables = {
-                t: [tuple(r) for r in self.conn.execute(f"SELECT * FROM {t} ORDER BY id")]
-                for t in ("models", "jobs", "plans")
-            }
-        files = sorted(str(p.relative_to(self.data_dir)) for p in self.artifact_dir.glob("*/*"))
-        return {"tables": tables, "artifacts": files}
+        """Every row (artifacts by checksum and size): to check that a bad request changed nothing."""
+        return _snapshot(self.engine)
 
 
-def snapshot_of(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """:meth:`Store.snapshot` of a data directory another process is serving (read-only, no recovery)."""
-    d = Path(data_dir)
-    conn = sqlite3.connect(f"file:{d / 'planshift.sqlite3'}?mode=ro", uri=True, timeout=30)
+def _snapshot(engine: Engine) -> dict[str, Any]:
+    with engine.connect() as c:
+        tables = {t.name: [tuple(r) for r in c.execute(sa.select(t).order_by(t.c.id))] for t in (M, J, P)}
+        tables["plan_states"] = [tuple(r) for r in c.execute(sa.select(S).order_by(S.c.plan_id))]
+        arts = [tuple(r) for r in c.execute(sa.select(A.c.sha256, A.c.size).order_by(A.c.sha256))]
+    return {"tables": tables, "artifacts": arts}
+
+
+def snapshot_of(target: str | os.PathLike[str]) -> dict[str, Any]:
+    """:meth:`Store.snapshot` of a database another process is serving: a data directory (its SQLite
+    file, opened read-only) or a database URL."""
+    text = str(target)
+    if "://" in text:
+        engine = db.make_engine(text)
+    else:
+        engine = db.make_engine(db.default_url(Path(text)), read_only=True)
     try:
-        tables = {
-            t: [tuple(r) for r in conn.execute(f"SELECT * FROM {t} ORDER BY id")] for t in ("models", "jobs", "plans")
-        }
+        return _snapshot(engine)
     finally:
-        conn.close()
-    files = sorted(str(p.relative_to(d)) for p in (d / "artifacts").glob("*/*"))
-    return {"tables": tables, "artifacts": files}
+        engine.dispose()

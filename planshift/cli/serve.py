@@ -1,4 +1,5 @@
-"""``planshift serve``: the HTTP service (FastAPI under uvicorn); see service/.
+"""``planshift serve`` (the HTTP service, FastAPI under uvicorn) and ``planshift worker`` (an RQ worker for
+the service's learning jobs); both are in service/, imported only when run.
 
 The port and the address are checked before anything is created (the data directory, the
 database): a bad port or one already in use is one sentence and exit status 2.
@@ -8,6 +9,7 @@ from __future__ import annotations
 import argparse
 import errno
 import socket
+import sys
 
 from planshift.errors import InvalidInputError
 
@@ -54,10 +56,36 @@ def register(sub) -> None:
                    help="where models and jobs are stored (default: $PLANSHIFT_DATA_DIR or ./planshift-data)")
     p.set_defaults(func=_serve)
 
+    w = sub.add_parser("worker", help="run a worker for the service's learning jobs (needs PLANSHIFT_QUEUE_URL)")
+    w.add_argument("--metrics-port", type=int, default=None,
+                   help="serve this worker's Prometheus metrics on this port (default: $PLANSHIFT_METRICS_PORT)")
+    w.add_argument("--burst", action="store_true", help="work until the queue is empty, then exit")
+    w.set_defaults(func=_worker)
+
+
+def _refuse(exc: Exception) -> int:
+    sys.stderr.write(f"planshift: {exc}\n")
+    return 2
+
 
 def _serve(args) -> int:
     check_bindable(args.host, args.port)
+    from service.core import StartupError
     from service.main import serve
 
-    serve(args.host, args.port, args.data_dir)
+    try:
+        serve(args.host, args.port, args.data_dir)
+    except StartupError as exc:
+        return _refuse(exc)
+    return 0
+
+
+def _worker(args) -> int:
+    from service.core import StartupError
+    from service.worker import main as worker_main
+
+    try:
+        worker_main(metrics_port=args.metrics_port, burst=args.burst)
+    except StartupError as exc:
+        return _refuse(exc)
     return 0

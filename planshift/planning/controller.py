@@ -67,6 +67,49 @@ class Controller:
     def error(self, y) -> float:
         return float(max(abs(y[i] - v) for i, v in self.plan.target.items()))
 
+    # -- state, to continue elsewhere ----------------------------------------------------------------
+    def to_state(self) -> dict:
+        """Everything that changes while stepping, as JSON-safe values (floats kept exactly).
+
+        With the model and the plan it started from, :meth:`from_state` rebuilds a controller whose
+        next steps are exactly this one's: the service stores it after every step, so that any
+        replica can take the next one.
+        """
+        def arr(v):
+            return None if v is None else [float(x) for x in np.ravel(v)]
+
+        replanned = self.replans > 0
+        return {
+            "plan": _plain(self.plan.to_dict()) if replanned else None,
+            "steps": self.steps, "replans": self.replans, "modes_seen": self.modes_seen,
+            "y_prev": arr(self._y_prev), "k": self.k, "sub": self.sub,
+            "ways": None if self.ways is None else [arr(w) for w in self.ways],
+            "anchors": [[int(g), arr(a), arr(b)] for g, (a, b) in self.anchors.items()],
+            "best": None if not np.isfinite(self.best) else float(self.best),
+            "since": self.since, "lost": self.lost,
+            "touch_n": arr(getattr(self, "_touch_n", None)),
+        }
+
+    @classmethod
+    def from_state(cls, model, plan: Plan, state: dict, **kwargs) -> "Controller":
+        """The controller :meth:`to_state` described; ``plan`` is the one it was first made with."""
+        def arr(v):
+            return None if v is None else np.asarray(v, float)
+
+        start = Plan.from_dict(state["plan"]) if state.get("plan") else plan
+        ctl = cls(model, start, **kwargs)
+        ctl.steps, ctl.replans = int(state["steps"]), int(state["replans"])
+        ctl.modes_seen = [list(m) for m in state["modes_seen"]]
+        ctl._y_prev = arr(state["y_prev"])
+        ctl.k, ctl.sub = int(state["k"]), str(state["sub"])
+        ctl.ways = None if state["ways"] is None else [arr(w) for w in state["ways"]]
+        ctl.anchors = {int(g): (arr(a), arr(b)) for g, a, b in state["anchors"]}
+        ctl.best = np.inf if state["best"] is None else float(state["best"])
+        ctl.since, ctl.lost = int(state["since"]), int(state["lost"])
+        if state.get("touch_n") is not None:
+            ctl._touch_n = arr(state["touch_n"])
+        return ctl
+
     # -- one step ------------------------------------------------------------------------------
     def step(self, observation, joints) -> dict:
         m = self.model
@@ -193,6 +236,17 @@ class Controller:
                 continue
             ways = route(m, y[m.groups[0]], goal, object_disc(m, b, y), margin=0.06)
         return ways
+
+
+def _plain(v):
+    """``v`` with numpy arrays and scalars as lists and Python numbers, tuples as lists."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if hasattr(v, "tolist"):
+        return _plain(v.tolist())
+    return v
 
 
 def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> dict:

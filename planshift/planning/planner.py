@@ -78,6 +78,27 @@ class Plan:
             "reach_distance": self.reach_distance,
         }
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "Plan":
+        """The plan :meth:`to_dict` (or its JSON) describes; what a stored plan is stepped from.
+
+        Raises
+        ------
+        InvalidInputError : ``d`` is not a feasible plan's dictionary.
+        """
+        def tuples(v):
+            return tuple(tuples(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+        try:
+            return cls(target={int(k): float(v) for k, v in d["target"].items()}, group=int(d["group"]),
+                       target_mode=int(d["target_mode"]), tau=tuple(int(t) for t in d["transition_sequence"]),
+                       g=tuples(d["g"]), mode_sequence=[list(m) for m in d["mode_sequence"]],
+                       via_points=[dict(v) for v in d["via_points"]], predicted=list(d["predicted"]),
+                       reach_relaxed=bool(d.get("reach_relaxed", False)),
+                       reach_distance=float(d.get("reach_distance", 0.0)))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InvalidInputError(f"not a plan's dictionary ({type(exc).__name__}: {exc})") from None
+
 
 def parse_target(target, n_obs: int) -> dict[int, float]:
     """{index: value} with int indices in range and finite values (keys may be strings "3")."""

@@ -1,12 +1,17 @@
-"""Liveness, readiness and metrics: open even when an API key is configured."""
+"""Liveness, readiness and metrics: open even when an API key is configured.
+
+``/readyz`` says *why* it is not ready (the database is not reachable, the storage is full, the
+data directory is read-only, the queue is not reachable) and nothing more: no path, pid or other
+internal of the host.  The details are in the service's log.
+"""
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
-from fastapi.responses import PlainTextResponse
+from fastapi import APIRouter
+from fastapi.responses import Response
 
 from service import metrics as m
 from service.deps import CoreDep
-from service.problems import ServiceError, problem_responses
+from service.problems import problem_responses
 from service.schemas import Health, Ready
 
 router = APIRouter(tags=["health"])
@@ -20,28 +25,18 @@ def healthz() -> Health:
 
 @router.get("/readyz", response_model=Ready, responses=problem_responses(500, 503))
 def readyz(core: CoreDep) -> Ready:
-    """The store is reachable (database readable, data directory writable)."""
-    try:
-        core.store.ping()
-        counts = core.store.model_counts()
-    except Exception as exc:  # noqa: BLE001 - any failure means not ready
-        raise ServiceError(503, f"the store is not reachable: {type(exc).__name__}: {exc}", slug="not-ready") from None
-    stats = core.runner.stats()
-    return Ready(status="ready", models=sum(counts.values()), jobs_running=stats.running, jobs_queued=stats.queued)
+    """The store is reachable and has room (database readable; embedded form: data directory writable
+    with free space), and so is the queue in the queue form."""
+    return Ready(status="ready", **core.readiness())
 
 
 @router.get(
     "/metrics",
-    response_class=PlainTextResponse,
-    responses={200: {"content": {m.CONTENT_TYPE.split(";")[0]: {"schema": {"type": "string"}}},
-                     "description": "Prometheus text format 0.0.4."}, **problem_responses(500)},
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}},
+                     "description": "Prometheus text exposition format."}, **problem_responses(500)},
 )
-def metrics(request: Request, core: CoreDep) -> PlainTextResponse:
-    """Request latency by route, jobs and models by state, runner occupancy."""
-    s = core.runner.stats()
-    text = request.app.state.metrics.render(
-        job_counts=core.store.job_counts(),
-        model_counts=core.store.model_counts(),
-        runner={"running": s.running, "queued": s.queued, "max_running": s.max_running, "max_queued": s.max_queued},
-    )
-    return PlainTextResponse(text, media_type=m.CONTENT_TYPE)
+def metrics(core: CoreDep) -> Response:
+    """Request latency by route, learning jobs finished, jobs and models by state, runner occupancy."""
+    body, content_type = m.render(core)
+    return Response(body, media_type=content_type)

@@ -69,7 +69,7 @@ def list_models(
     core: CoreDep,
     limit: Annotated[int, Query(ge=1, le=100)] = 50,
     offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
-    state: Literal["learning", "ready", "failed", "cancelled"] | None = None,
+    state: Literal["learning", "ready", "failed", "cancelled", "corrupt"] | None = None,
 ) -> ModelList:
     """Models, newest first."""
     rows, total = core.store.list_models(limit=limit, offset=offset, state=state)

@@ -1,0 +1,247 @@
+"""The database: SQLAlchemy 2 Core tables, the engine for a URL, and the Alembic migrations.
+
+``PLANSHIFT_DATABASE_URL`` picks the engine: ``sqlite:///PATH`` (the default, in the data directory)
+or ``postgresql://...`` (driven by psycopg 3).  The schema is versioned by Alembic
+(``service/migrations``); :func:`migrate` brings any database to the newest revision, under a lock
+so that replicas starting together do not race.
+
+SQLite is opened in WAL mode with ``synchronous=FULL`` and every write transaction starts with
+``BEGIN IMMEDIATE`` (the SQLAlchemy recipe for SQLite's transactions): a transaction that reads and
+then writes cannot be overtaken by another writer.  On PostgreSQL the same read-then-write steps
+take a transaction-level advisory lock (:func:`serialize`).
+"""
+from __future__ import annotations
+
+import errno
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy import event
+from sqlalchemy.engine import Connection, Engine
+
+metadata = sa.MetaData()
+
+models = sa.Table(
+    "models", metadata,
+    sa.Column("id", sa.Text, primary_key=True),
+    sa.Column("state", sa.Text, nullable=False),
+    sa.Column("scene", sa.Text, nullable=False),
+    sa.Column("scene_name", sa.Text, nullable=False),
+    sa.Column("seed", sa.BigInteger, nullable=False),
+    sa.Column("budget", sa.Text),
+    sa.Column("job_id", sa.Text, nullable=False),
+    sa.Column("sha256", sa.Text),
+    sa.Column("size", sa.BigInteger),
+    sa.Column("summary", sa.Text),
+    sa.Column("error", sa.Text),
+    sa.Column("created_at", sa.Double, nullable=False),
+    sa.Column("updated_at", sa.Double, nullable=False),
+)
+
+jobs = sa.Table(
+    "jobs", metadata,
+    sa.Column("id", sa.Text, primary_key=True),
+    sa.Column("model_id", sa.Text, nullable=False),
+    sa.Column("state", sa.Text, nullable=False),
+    sa.Column("progress", sa.Double, nullable=False, server_default="0"),
+    sa.Column("stage", sa.Text),
+    sa.Column("error", sa.Text),
+    sa.Column("worker_pid", sa.BigInteger),
+    sa.Column("runner", sa.Text, nullable=False, server_default="local"),
+    sa.Column("created_at", sa.Double, nullable=False),
+    sa.Column("started_at", sa.Double),
+    sa.Column("finished_at", sa.Double),
+)
+
+plans = sa.Table(
+    "plans", metadata,
+    sa.Column("id", sa.Text, primary_key=True),
+    sa.Column("model_id", sa.Text, nullable=False),
+    sa.Column("request", sa.Text, nullable=False),
+    sa.Column("plan", sa.Text, nullable=False),
+    sa.Column("created_at", sa.Double, nullable=False),
+)
+
+sa.Index("models_sha", models.c.sha256)
+sa.Index("jobs_state", jobs.c.state)
+sa.Index("plans_model", plans.c.model_id)
+
+# The closed loop's state after each step (the library's Controller.to_state()), so that any replica
+# can take the next step; ``version`` counts steps and makes two concurrent steps of one plan collide.
+plan_states = sa.Table(
+    "plan_states", metadata,
+    sa.Column("plan_id", sa.Text, primary_key=True),
+    sa.Column("version", sa.BigInteger, nullable=False),
+    sa.Column("state", sa.Text, nullable=False),
+    sa.Column("updated_at", sa.Double, nullable=False),
+)
+
+# Content-addressed model artifacts: one row per distinct SHA-256, verified on every read.
+artifacts = sa.Table(
+    "artifacts", metadata,
+    sa.Column("sha256", sa.Text, primary_key=True),
+    sa.Column("size", sa.BigInteger, nullable=False),
+    sa.Column("data", sa.LargeBinary, nullable=False),
+    sa.Column("created_at", sa.Double, nullable=False),
+)
+
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+_PG_LOCK_MIGRATE = 0x706C_616E_7368_0001  # advisory lock keys ('plansh' + n), any fixed 63-bit numbers
+PG_LOCK_WRITE = 0x706C_616E_7368_0002
+PG_LOCK_LOCAL_RUNNER = 0x706C_616E_7368_0003
+
+
+def normalise_url(url: str) -> str:
+    """``postgresql://`` and ``postgres://`` mean psycopg 3 (SQLAlchemy's default would be psycopg2)."""
+    for prefix in ("postgresql://", "postgres://"):
+        if url.startswith(prefix):
+            return "postgresql+psycopg://" + url[len(prefix):]
+    return url
+
+
+def default_url(data_dir: Path) -> str:
+    return f"sqlite:///{Path(data_dir).resolve() / 'planshift.sqlite3'}"
+
+
+def is_sqlite(engine_or_url: Engine | str) -> bool:
+    url = engine_or_url if isinstance(engine_or_url, str) else str(engine_or_url.url)
+    return url.startswith("sqlite")
+
+
+def make_engine(url: str, *, read_only: bool = False) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, FULL sync, a busy timeout and BEGIN IMMEDIATE."""
+    url = normalise_url(url)
+    if not is_sqlite(url):
+        return sa.create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10)
+    if read_only:
+        path = sa.make_url(url).database
+        engine = sa.create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", poolclass=sa.pool.NullPool)
+    else:
+        engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
+                                  poolclass=sa.pool.NullPool)
+
+    @event.listens_for(engine, "connect")
+    def _connect(dbapi_conn: sqlite3.Connection, _record: Any) -> None:
+        dbapi_conn.isolation_level = None  # SQLAlchemy emits BEGIN itself (below)
+        if not read_only:
+            mode = dbapi_conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise sqlite3.OperationalError(f"SQLite refused WAL journal mode (got {mode!r})")
+        dbapi_conn.execute("PRAGMA synchronous=FULL")
+        dbapi_conn.execute("PRAGMA foreign_keys=ON")
+
+    @event.listens_for(engine, "begin")
+    def _begin(conn: Connection) -> None:
+        # reads take no write lock (WAL readers never wait); a write transaction takes it at BEGIN
+        reading = read_only or conn.get_execution_options().get("planshift_read", False)
+        conn.exec_driver_sql("BEGIN" if reading else "BEGIN IMMEDIATE")
+
+    return engine
+
+
+def serialize(conn: Connection) -> None:
+    """Inside a transaction: wait for every other writer doing the same (SQLite: BEGIN IMMEDIATE did)."""
+    if conn.dialect.name == "postgresql":
+        conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": PG_LOCK_WRITE})
+
+
+def alembic_config(connection: Connection, data_dir: Path | None) -> Any:
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    cfg.attributes["connection"] = connection
+    cfg.attributes["data_dir"] = data_dir
+    return cfg
+
+
+def head_revision() -> str:
+    from alembic.script import ScriptDirectory
+
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    head = ScriptDirectory.from_config(cfg).get_current_head()
+    assert head is not None
+    return head
+
+
+class SchemaError(Exception):
+    """The database holds a schema this service does not know."""
+
+
+def migrate(engine: Engine, data_dir: Path | None = None) -> str:
+    """Upgrade the database to the newest revision; return it.
+
+    A SQLite database written before the migrations existed (``PRAGMA user_version = 1``, no
+    ``alembic_version`` table) is stamped as revision 0001, the schema it has, and upgraded from there.
+    """
+    from alembic import command
+    from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    with engine.begin() as conn:
+        if conn.dialect.name == "postgresql":
+            conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK_MIGRATE})
+        cfg = alembic_config(conn, data_dir)
+        current = MigrationContext.configure(conn).get_current_revision()
+        known = {s.revision for s in ScriptDirectory.from_config(cfg).walk_revisions()}
+        if current is not None and current not in known:
+            raise SchemaError(f"the database has schema revision {current!r}; this service knows up to"
+                              f" {head_revision()!r} (is a newer planshift using it?)")
+        if current is None and conn.dialect.name == "sqlite" and sa.inspect(conn).has_table("models"):
+            version = conn.exec_driver_sql("PRAGMA user_version").fetchone()[0]
+            if version != 1:
+                raise SchemaError(f"the database has schema version {version}; this service knows 1 and the"
+                                  " Alembic revisions after it")
+            command.stamp(cfg, "0001")
+        command.upgrade(cfg, "head")
+        return MigrationContext.configure(conn).get_current_revision() or ""
+
+
+# --------------------------------------------------------------------------- errors the operator must see
+def _errno_of(exc: BaseException) -> int | None:
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno is not None:
+            return exc.errno
+        exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
+    return None
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """True for 'no space left' from the OS, SQLite (SQLITE_FULL) or PostgreSQL (SQLSTATE 53100)."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if isinstance(e, sqlite3.Error) and (getattr(e, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
+                                             or "database or disk is full" in str(e)):
+            return True
+        if getattr(e, "sqlstate", None) in ("53100", "53000"):  # disk_full, insufficient_resources
+            return True
+        orig = getattr(e, "orig", None)
+        e = orig if isinstance(orig, BaseException) else (e.__cause__ or e.__context__)
+    return False
+
+
+def is_read_only(exc: BaseException) -> bool:
+    e: BaseException | None = exc
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            return True
+        if isinstance(e, sqlite3.Error) and ("readonly" in str(e) or "read-only" in str(e)):
+            return True
+        orig = getattr(e, "orig", None)
+        e = orig if isinstance(orig, BaseException) else (e.__cause__ or e.__context__)
+    return False
+
+
+def is_unreachable(exc: BaseException) -> bool:
+    return isinstance(exc, (sa.exc.OperationalError, sa.exc.InterfaceError)) and not is_disk_full(exc)
