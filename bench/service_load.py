@@ -3,6 +3,13 @@
     python bench/service_load.py                       # learn a small model, then 4 clients x 10 s
     python bench/service_load.py --clients 8 --duration 30
     python bench/service_load.py --data-dir D --model-id mdl_...   # reuse a learned model
+    python bench/service_load.py --replicas 2          # the scale-out form: 1 vs 2 replicas, 1 vs 2 workers
+
+``--replicas N`` starts a real PostgreSQL and redis-server (the Debian packages' binaries, as the
+tests do) and measures the queue form: learn-job throughput with 1 worker, then with N workers
+(``--jobs`` learn jobs each, all submitted at once), and plan throughput against 1 replica, then
+against N replicas (the clients spread over them). It prints one JSON line with each figure,
+``cpu_s`` of the service's processes beside the wall time, and the ratios N/1.
 
 Starts the real service (``python -m service`` under uvicorn) on a free loopback port, learns one
 model through the API (unless ``--model-id`` is given), then runs ``--clients`` threads, each with its
@@ -31,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
-from service.testing import LiveServer  # noqa: E402
+from service.testing import LiveServer, LiveWorker, PostgresServer, RedisServer  # noqa: E402
 
 TARGETS = [{"0": 1.3, "1": 0.6}, {"2": 0.5}]
 
@@ -64,15 +71,17 @@ def learn(url: str, budget: dict | None, timeout: float = 900) -> tuple[str, flo
             time.sleep(0.5)
 
 
-def run_load(url: str, model_id: str, clients: int, duration: float) -> dict:
+def run_load(url: str | list[str], model_id: str, clients: int, duration: float) -> dict:
     states = start_states()
     latencies: list[list[float]] = [[] for _ in range(clients)]
     statuses: list[Counter] = [Counter() for _ in range(clients)]
     barrier = threading.Barrier(clients + 1)
     stop_at = [0.0]
 
+    urls = [url] if isinstance(url, str) else url
+
     def worker(k: int) -> None:
-        with httpx.Client(base_url=url, timeout=30) as c:
+        with httpx.Client(base_url=urls[k % len(urls)], timeout=30) as c:
             i = k
             c.get("/healthz")  # open the connection before the clock starts
             barrier.wait()
@@ -114,15 +123,97 @@ def run_load(url: str, model_id: str, clients: int, duration: float) -> dict:
     }
 
 
+def cpu_seconds(pids: list[int]) -> float:
+    """utime + stime of each process and of its reaped children (a worker's work horses), from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += sum(int(fields[i]) for i in (11, 12, 13, 14))  # utime stime cutime cstime
+    return total / tick
+
+
+def learn_throughput(urls: list[str], jobs: int, pids: list[int]) -> dict:
+    """Submit ``jobs`` learn jobs at once (seeds 0..jobs-1) and wait for all: jobs per minute."""
+    cpu0, t0 = cpu_seconds(pids), time.perf_counter()
+    ids = []
+    with httpx.Client(timeout=60) as c:
+        for k in range(jobs):
+            r = c.post(urls[k % len(urls)] + "/v1/models", json={"scene": "paper", "seed": k})
+            r.raise_for_status()
+            ids.append(r.json())
+        done: dict[str, dict] = {}
+        while len(done) < len(ids):
+            for started in ids:
+                if started["job_id"] not in done:
+                    job = c.get(urls[0] + f"/v1/jobs/{started['job_id']}").json()
+                    if job["state"] not in ("queued", "running"):
+                        done[started["job_id"]] = job
+            if time.perf_counter() - t0 > 1800:
+                raise SystemExit("learning took too long")
+            time.sleep(0.5)
+    wall = time.perf_counter() - t0
+    failed = [j for j in done.values() if j["state"] != "succeeded"]
+    if failed:
+        raise SystemExit(f"learning failed: {failed[0]['error']}")
+    return {"jobs": jobs, "wall_s": round(wall, 2), "cpu_s": round(cpu_seconds(pids) - cpu0, 2),
+            "jobs_per_min": round(60 * jobs / wall, 3), "model_id": ids[0]["model_id"]}
+
+
+def scale_out(a: argparse.Namespace) -> dict:
+    """The queue form on a real PostgreSQL and Redis: 1 vs N workers, 1 vs N replicas."""
+    out: dict = {"replicas": a.replicas, "clients": a.clients, "duration_s": a.duration, "cpu_count": os.cpu_count()}
+    with tempfile.TemporaryDirectory(prefix="planshift-scale-") as tmp, PostgresServer() as pg, RedisServer() as rd:
+        env = {"PLANSHIFT_DATABASE_URL": pg.new_database("bench"), "PLANSHIFT_QUEUE_URL": rd.url(),
+               "PLANSHIFT_LOG_LEVEL": "WARNING", "PLANSHIFT_MAX_CONCURRENT_JOBS": str(a.replicas),
+               "PLANSHIFT_MAX_QUEUED_JOBS": str(2 * a.jobs)}
+        servers = [LiveServer(Path(tmp) / f"api{k}", env=env).start() for k in range(a.replicas)]
+        workers: list[LiveWorker] = []
+        try:
+            urls = [s.url for s in servers]
+            for n in sorted({1, a.replicas}):
+                while len(workers) < n:
+                    workers.append(LiveWorker(tmp, env=env, name=f"worker{len(workers)}").start())
+                res = learn_throughput(urls, a.jobs, [w.pid for w in workers if w.pid])
+                out[f"learn_{n}_workers"] = res
+                out.setdefault("model_id", res["model_id"])
+            for n in sorted({1, a.replicas}):
+                pids = [s.pid for s in servers[:n] if s.pid]
+                cpu0 = cpu_seconds(pids)
+                load = run_load(urls[:n], out["model_id"], a.clients, a.duration)
+                load["cpu_s"] = round(cpu_seconds(pids) - cpu0, 2)
+                out[f"plan_{n}_replicas"] = load
+        finally:
+            for w in workers:
+                w.stop()
+            for s in servers:
+                s.stop()
+    if a.replicas > 1:
+        n = a.replicas
+        out[f"plan_rps_ratio_{n}_to_1"] = round(out[f"plan_{n}_replicas"]["rps"] / out["plan_1_replicas"]["rps"], 3)
+        out[f"learn_throughput_ratio_{n}_to_1"] = round(
+            out[f"learn_{n}_workers"]["jobs_per_min"] / out["learn_1_workers"]["jobs_per_min"], 3)
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--clients", type=int, default=4)
     p.add_argument("--duration", type=float, default=10.0, help="seconds of load (bounded)")
     p.add_argument("--data-dir", default=None, help="serve this data directory (default: a temporary one)")
     p.add_argument("--model-id", default=None, help="plan with this ready model instead of learning one")
+    p.add_argument("--replicas", type=int, default=None, choices=(1, 2, 3, 4),
+                   help="the scale-out form with this many API replicas and workers (PostgreSQL + Redis)")
+    p.add_argument("--jobs", type=int, default=2, help="--replicas: learn jobs per worker count (default 2)")
     a = p.parse_args()
     if not 0 < a.duration <= 600:
         raise SystemExit("--duration must be in (0, 600] seconds")
+    if a.replicas is not None:
+        print(json.dumps(scale_out(a)))
+        return
     with tempfile.TemporaryDirectory(prefix="planshift-load-") as tmp:
         data = Path(a.data_dir) if a.data_dir else Path(tmp) / "data"
         env = {"PLANSHIFT_LOG_LEVEL": "WARNING"}

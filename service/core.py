@@ -34,7 +34,7 @@ from service.settings import Settings
 log = logging.getLogger("planshift.service")
 
 LEARN_TARGET = "service.worker:learn_job"
-STORAGE_FULL = ("the service's storage is full (no space left for the database); nothing was stored —"
+STORAGE_FULL = ("The service's storage is full (no space left for the database); nothing was stored —"
                 " free space and retry")
 
 
@@ -120,7 +120,12 @@ class StoreJobEvents:
         if last and last[1] == stage and now - last[0] < 0.5 and abs(fraction - last[2]) < 0.05:
             return
         self._last[job_id] = (now, stage, fraction)
-        self.store.job_progress(job_id, stage, fraction)
+        try:
+            self.store.job_progress(job_id, stage, fraction)
+        except Exception as exc:
+            if not db.is_disk_full(exc):
+                raise
+            log.warning("progress not stored: storage full", extra={"job_id": job_id})  # the job goes on
 
     def on_succeeded(self, job_id: str, artifact: bytes, meta: dict[str, Any]) -> None:
         from service import metrics
@@ -309,6 +314,21 @@ class Core:
         return {"models": sum(models.values()), "models_corrupt": models.get("corrupt", 0),
                 "jobs_running": jobs["running"], "jobs_queued": jobs["queued"]}
 
+    def check_free_space(self) -> None:
+        """Embedded form: refuse work whose result could not be stored (507) when the data directory's
+        file system has less than PLANSHIFT_MIN_FREE_BYTES free."""
+        if not self.store.sqlite:
+            return
+        try:
+            free = shutil.disk_usage(self.settings.data_dir).free
+        except OSError:
+            return  # the write itself will say what is wrong
+        if free < self.settings.min_free_bytes:
+            self.last_disk_full = time.monotonic()
+            raise ServiceError(507, f"The service's storage is full ({free // 1_048_576} MiB free, less than"
+                               " PLANSHIFT_MIN_FREE_BYTES): a learned model could not be stored; free space and retry",
+                               slug="storage-full", headers={"Retry-After": "30"})
+
     def storage_full(self) -> ServiceError:
         self.last_disk_full = time.monotonic()
         return ServiceError(507, STORAGE_FULL, slug="storage-full", headers={"Retry-After": "30"})
@@ -336,6 +356,7 @@ class Core:
                        budget: dict[str, Any] | None) -> tuple[st.ModelRow, st.JobRow]:
         self.check_scene_limits(scene)
         self.check_budget_limits(budget)
+        self.check_free_space()
         s = self.settings
         with self._submit_lock:  # check capacity, create rows and queue as one step (in this process)
             if self.runner is not None and self.runner.stats().full:
@@ -377,8 +398,9 @@ class Core:
     def get_job(self, job_id: str) -> st.JobRow:
         try:
             row = self.store.get_job(job_id)
-            if row.state == "running" and row.runner == "rq" and self.queue is not None:
+            if row.state in st.ACTIVE_JOB_STATES and row.runner == "rq" and self.queue is not None:
                 self.queue.cleanup_abandoned()  # a dead worker's job becomes 'interrupted' here
+                self.queue.settle(job_id)
                 row = self.store.get_job(job_id)
                 if row.state == "running":
                     stage, progress = self.queue.progress(job_id)

@@ -366,8 +366,13 @@ class LocalProcessRunner(JobRunner):
                 if not r.done:
                     self._stop_process(r)
                     self._finish(r)
+                from service.db import is_disk_full
+                from service.queue import STORAGE_FULL_JOB
+
+                why = STORAGE_FULL_JOB if is_disk_full(exc) else \
+                    f"internal error while finishing the job ({type(exc).__name__})"
                 try:
-                    self.events.on_failed(job_id, f"internal error while finishing the job ({type(exc).__name__})")
+                    self.events.on_failed(job_id, why)
                 except Exception:  # noqa: BLE001
                     log.exception("could not record the failure", extra={"job_id": job_id})
 

@@ -61,12 +61,16 @@ def _serializer() -> Any:
     return JSONSerializer
 
 
-def make_queue(settings: Settings, connection: Any = None) -> Any:
+def make_queue(settings: Settings, connection: Any = None, *, in_threads: bool = False) -> Any:
+    """The learn queue.  ``in_threads``: callbacks may run outside the main thread (the API's request
+    threads run RQ's clean-up), so their time limit is a timer, not SIGALRM."""
     from rq import Queue
+    from rq.timeouts import TimerDeathPenalty
 
     assert settings.queue_url
     return Queue(settings.queue_name, connection=connection or connect(settings.queue_url),
-                 serializer=_serializer(), default_timeout=int(settings.job_timeout_s))
+                 serializer=_serializer(), default_timeout=int(settings.job_timeout_s),
+                 death_penalty_class=TimerDeathPenalty if in_threads else None)
 
 
 class RQRunner:
@@ -76,7 +80,7 @@ class RQRunner:
         self.settings = settings
         self.store = store
         self.redis = connect(settings.queue_url or "")
-        self.queue = make_queue(settings, self.redis)
+        self.queue = make_queue(settings, self.redis, in_threads=True)
         self._last_cleanup = 0.0
         self._cleanup_lock = threading.Lock()
 
@@ -129,6 +133,16 @@ class RQRunner:
                 job.cancel()
             except InvalidJobOperation:
                 pass
+
+    def settle(self, job_id: str) -> None:
+        """A job RQ has finished with but the database still calls active (its callback could not write,
+        say): record RQ's verdict — failed as ``interrupted`` (or ``cancelled`` when it was stopped)."""
+        job = self._job(job_id)
+        status = "missing" if job is None else job.get_status(refresh=True)
+        if status in ("failed", "missing"):
+            self.store.job_finished_badly(job_id, state="failed", error=st.INTERRUPTED)
+        elif status in ("stopped", "canceled"):
+            self.store.job_finished_badly(job_id, state="cancelled", error=None)
 
     def progress(self, job_id: str) -> tuple[str | None, float | None]:
         """The running job's stage and progress from its RQ meta; also lets RQ fail abandoned jobs."""

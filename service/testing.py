@@ -58,6 +58,11 @@ class LiveServer:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
+    @property
+    def store_target(self) -> str:
+        """What :func:`service.store.snapshot_of` reads: the database URL, or the SQLite data directory."""
+        return self.extra_env.get("PLANSHIFT_DATABASE_URL") or str(self.data_dir)
+
     def start(self) -> "LiveServer":
         self.data_dir.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "PLANSHIFT_DATA_DIR": str(self.data_dir), **self.extra_env}
@@ -130,14 +135,22 @@ class LiveWorker:
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen([sys.executable, "-m", "planshift", "worker"], env=env, cwd=str(ROOT),
                                      stdout=self._log, stderr=subprocess.STDOUT)
+        from redis import Redis
+        from rq import Worker
+
         deadline = time.monotonic() + 60
-        while b"Listening on" not in self.log_path.read_bytes() and b"listening on" not in self.log_path.read_bytes():
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the worker exited with {self.proc.returncode}:\n{self.log_tail()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the worker did not start listening in 60 s:\n{self.log_tail()}")
-            time.sleep(0.1)
+        with Redis.from_url(self.env["PLANSHIFT_QUEUE_URL"]) as redis:
+            while not any(w.pid == self.proc.pid for w in Worker.all(connection=redis)):  # registered with RQ
+                self._check_start(deadline)
         return self
+
+    def _check_start(self, deadline: float) -> None:
+        assert self.proc is not None
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"the worker exited with {self.proc.returncode}:\n{self.log_tail()}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the worker did not register with RQ in 60 s:\n{self.log_tail()}")
+        time.sleep(0.1)
 
     @property
     def pid(self) -> int | None:

@@ -12,6 +12,37 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 
+# ----------------------------------------------------------------------------- real PostgreSQL and Redis
+@pytest.fixture(scope="session")
+def postgres():
+    """A PostgreSQL cluster from the Debian package's binaries, for the whole run (a fresh database per use)."""
+    from service.testing import PostgresServer
+
+    with PostgresServer() as pg:
+        yield pg
+
+
+@pytest.fixture(scope="session")
+def redis_server():
+    from service.testing import RedisServer
+
+    with RedisServer() as r:
+        yield r
+
+
+@pytest.fixture(scope="session")
+def store_env(request):
+    """``store_env("sqlite")`` -> {} (the default: SQLite in the data directory);
+    ``store_env("postgresql")`` -> {"PLANSHIFT_DATABASE_URL": a fresh database}."""
+    def make(backend: str) -> dict:
+        if backend == "sqlite":
+            return {}
+        assert backend == "postgresql", backend
+        return {"PLANSHIFT_DATABASE_URL": request.getfixturevalue("postgres").new_database()}
+
+    return make
+
+
 @pytest.fixture(scope="session")
 def paper():
     from planshift.world.scene import load_scene

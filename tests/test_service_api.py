@@ -1,7 +1,8 @@
 """The HTTP contract against a real uvicorn process: problem+json errors, strict input, limits, auth, metrics.
 
-No learning happens here (see test_service_e2e.py); every request below must be refused with the
-right 4xx, a sentence, no traceback — and leave the store exactly as it was.
+Every test runs on both databases: SQLite in the data directory and a real PostgreSQL.  No learning
+happens here (see test_service_e2e.py); every request below must be refused with the right 4xx, a
+sentence, no traceback — and leave the store exactly as it was.
 """
 from __future__ import annotations
 
@@ -19,10 +20,15 @@ API_KEY = "s3cret-key"
 VALID_PLAN = {"observation": [1.0, 0.5, 0.75, 1.6], "joints": [0.1, -1.0], "target": {"3": 1.9}}
 
 
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def backend(request):
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(tmp_path_factory, backend, store_env):
     d = tmp_path_factory.mktemp("api") / "data"
-    with LiveServer(d, env={"PLANSHIFT_MAX_BODY_BYTES": "65536"}) as srv:
+    with LiveServer(d, env={"PLANSHIFT_MAX_BODY_BYTES": "65536", **store_env(backend)}) as srv:
         yield srv
 
 
@@ -111,6 +117,7 @@ BAD_BODIES = [
     ("/v1/models", b'{"scene": "paper", "seed": "1"}', 422, "seed"),
     ("/v1/models", b'{"scene": "paper", "seed": false}', 422, "seed"),
     ("/v1/models", b'{"scene": "paper", "seed": 1.5}', 422, "seed"),
+    ("/v1/models", b'{"scene": "paper", "seed": 1e300}', 422, "seed"),
     ("/v1/models", b'{"scene": "paper", "seed": NaN}', 422, "seed"),
     ("/v1/models", b'{"scene": "paper", "seed": -1}', 422, "seed"),
     ("/v1/models", b'{"scene": "paper", "colour": "red"}', 422, "colour"),
@@ -144,12 +151,12 @@ BAD_BODIES = [
 
 @pytest.mark.parametrize(("path", "raw", "status", "words"), BAD_BODIES, ids=[b[1][:40].decode() for b in BAD_BODIES])
 def test_bad_input_is_a_4xx_sentence_and_changes_nothing(server, http, path, raw, status, words):
-    before = snapshot_of(server.data_dir)
+    before = snapshot_of(server.store_target)
     r = http.post(path, content=raw, headers={"content-type": "application/json"})
     body = assert_problem(r, status, contains=words)
     if status == 422 and body["type"].endswith("validation-error"):
         assert body["errors"] and all({"loc", "msg", "type"} <= set(e) for e in body["errors"])
-    assert snapshot_of(server.data_dir) == before
+    assert snapshot_of(server.store_target) == before
 
 
 def test_scene_over_the_size_limits(server, http):
@@ -158,7 +165,7 @@ def test_scene_over_the_size_limits(server, http):
     scene["arm"]["links"] = [0.2] * n
     scene["arm"]["joint_limits"] = [[-1.0, 1.0]] * n
     scene["arm"]["initial_postures"] = [[0.0] * n]
-    before = snapshot_of(server.data_dir)
+    before = snapshot_of(server.store_target)
     assert_problem(http.post("/v1/models", json={"scene": scene}), 422, slug="limit-exceeded",
                    contains="PLANSHIFT_MAX_JOINTS")
     scene = copy.deepcopy(PAPER_SCENE)
@@ -166,11 +173,11 @@ def test_scene_over_the_size_limits(server, http):
     scene["objects"] += [{**obj, "name": f"extra{k}"} for k in range(3)]
     assert_problem(http.post("/v1/models", json={"scene": scene}), 422, slug="limit-exceeded",
                    contains="PLANSHIFT_MAX_OBJECTS")
-    assert snapshot_of(server.data_dir) == before
+    assert snapshot_of(server.store_target) == before
 
 
 def test_body_limit(server, http):
-    before = snapshot_of(server.data_dir)
+    before = snapshot_of(server.store_target)
     big = b'{"scene": "paper", "pad": "' + b"x" * 70_000 + b'"}'
     assert_problem(http.post("/v1/models", content=big, headers={"content-type": "application/json"}), 413,
                    slug="body-too-large")
@@ -180,7 +187,7 @@ def test_body_limit(server, http):
             yield b"x" * 8192
 
     assert_problem(http.post("/v1/models", content=chunks(), headers={"content-type": "application/json"}), 413)
-    assert snapshot_of(server.data_dir) == before
+    assert snapshot_of(server.store_target) == before
 
 
 def test_query_parameters_are_strict(http):
@@ -196,7 +203,7 @@ def test_request_id_and_metrics(http):
     r = http.get("/v1/models/mdl_nope")
     assert r.json()["request_id"] == r.headers["x-request-id"]
     text = http.get("/metrics").text
-    assert http.get("/metrics").headers["content-type"].startswith("text/plain; version=0.0.4")
+    assert http.get("/metrics").headers["content-type"].startswith("text/plain; version=")
     assert "# TYPE planshift_http_request_duration_seconds histogram" in text
     assert 'route="/v1/models/{model_id}",status="404"' in text  # templates, not ids
     assert "mdl_nope" not in text
@@ -206,8 +213,9 @@ def test_request_id_and_metrics(http):
 
 
 @pytest.fixture(scope="module")
-def keyed(tmp_path_factory):
-    with LiveServer(tmp_path_factory.mktemp("auth") / "data", env={"PLANSHIFT_API_KEY": API_KEY}) as srv:
+def keyed(tmp_path_factory, backend, store_env):
+    env = {"PLANSHIFT_API_KEY": API_KEY, **store_env(backend)}
+    with LiveServer(tmp_path_factory.mktemp("auth") / "data", env=env) as srv:
         yield srv
 
 
@@ -217,7 +225,7 @@ def keyed(tmp_path_factory):
      ("DELETE", "/v1/models/mdl_x", None), ("POST", "/v1/models/mdl_x/plans", VALID_PLAN)],
 )
 def test_api_key_guards_every_v1_route(keyed, method, path, body):
-    before = snapshot_of(keyed.data_dir)
+    before = snapshot_of(keyed.store_target)
     with keyed.client() as c:
         r = c.request(method, path, json=body)
         assert_problem(r, 401, slug="unauthorized", contains="API key")
@@ -226,7 +234,7 @@ def test_api_key_guards_every_v1_route(keyed, method, path, body):
                        contains="not valid")
         assert_problem(c.request(method, path, json=body, headers={"X-API-Key": "wrong"}), 401)
         assert_problem(c.request(method, path, json=body, headers={"Authorization": f"Basic {API_KEY}"}), 401)
-    assert snapshot_of(keyed.data_dir) == before
+    assert snapshot_of(keyed.store_target) == before
 
 
 def test_api_key_accepted_and_health_stays_open(keyed):

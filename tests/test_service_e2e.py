@@ -1,12 +1,14 @@
 """End to end against a real uvicorn process: learn -> poll -> plan -> step loop -> rollout; restart;
-crash recovery; the job queue's limits and a cancel that really stops the worker.
+a corrupt artifact; crash recovery; the job queue's limits and a cancel that really stops the worker.
+
+The learn-and-plan tests run in both forms: embedded (SQLite, the server's own worker processes) and
+queue (a real PostgreSQL and redis-server, the job learned by a ``planshift worker``).
 
 The robot for the step loop is the library's own DART world, run here in the test (the client side),
 exactly as a user with their own simulator would.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import time
@@ -17,8 +19,11 @@ import numpy as np
 import pytest
 
 from planshift.world.simulator import World
+import sqlalchemy as sa
+
+from service import db
 from service.store import snapshot_of
-from service.testing import LiveServer, remember_learned
+from service.testing import LiveServer, LiveWorker, remember_learned
 
 pytestmark = pytest.mark.slow
 
@@ -48,11 +53,19 @@ def problem(r: httpx.Response, status: int, slug: str | None = None) -> dict:
     return body
 
 
-@pytest.fixture(scope="module")
-def learned(tmp_path_factory):
+@pytest.fixture(scope="module", params=["embedded", "queue"])
+def learned(request, tmp_path_factory):
     """A server that has learned one model through the API, and what that took."""
-    data = tmp_path_factory.mktemp("e2e") / "data"
-    srv = LiveServer(data).start()
+    base = tmp_path_factory.mktemp("e2e")
+    data = base / "data"
+    env: dict[str, str] = {}
+    worker = None
+    if request.param == "queue":
+        env = {"PLANSHIFT_DATABASE_URL": request.getfixturevalue("postgres").new_database(),
+               "PLANSHIFT_QUEUE_URL": request.getfixturevalue("redis_server").url()}
+        worker = LiveWorker(base, env=env).start()
+    request.addfinalizer(lambda: worker and worker.stop())
+    srv = LiveServer(data, env=env).start()
     t0 = time.perf_counter()
     with srv.client() as c:
         r = c.post("/v1/models", json={"scene": "paper", "seed": 0})
@@ -70,11 +83,14 @@ def learned(tmp_path_factory):
                 break
             time.sleep(0.25)
     info = {"model_id": started["model_id"], "job_id": started["job_id"], "early": early, "jobs": seen,
-            "learn_s": time.perf_counter() - t0}
+            "learn_s": time.perf_counter() - t0, "form": request.param}
+    if seen[-1]["state"] == "succeeded" and request.param == "embedded":
+        srv.stop()  # offer a pristine copy to later tests (schemathesis) before these ones change it
+        shutil.copytree(data, base / "pristine")
+        remember_learned(base / "pristine", started["model_id"])
+        srv.start()
     yield srv, info
     srv.stop()
-    if seen[-1]["state"] == "succeeded":
-        remember_learned(data, started["model_id"])
 
 
 @pytest.fixture(scope="module")
@@ -95,15 +111,14 @@ def test_learning_job_reports_progress_and_yields_a_model(learned, http):
     m = http.get(f"/v1/models/{info['model_id']}").json()
     assert m["state"] == "ready" and m["n_observations"] == 4 and m["n_joints"] == 2
     assert m["summary"]["groups"][0] == [0, 1] and len(m["summary"]["groups"]) >= 2
-    artifact = srv.data_dir / "artifacts" / m["checksum"][:2] / f"{m['checksum']}.bin"
-    assert hashlib.sha256(artifact.read_bytes()).hexdigest() == m["checksum"]
-    assert m["size_bytes"] == artifact.stat().st_size
+    assert snapshot_of(srv.store_target)["artifacts"] == [(m["checksum"], m["size_bytes"])]
     listed = http.get("/v1/models", params={"state": "ready"}).json()
     assert [x["id"] for x in listed["items"]] == [info["model_id"]] and listed["total"] == 1
     png = http.get(f"/v1/models/{info['model_id']}/figures/boundaries")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png" and png.content[:8] == b"\x89PNG\r\n\x1a\n"
     metrics = http.get("/metrics").text
-    assert 'planshift_jobs{state="succeeded"} 1' in metrics
+    assert 'planshift_jobs{state="succeeded"} 1.0' in metrics
+    assert 'planshift_learn_jobs_total{outcome="succeeded"} 1.0' in metrics or info["form"] == "queue"
 
 
 def _close_loop(http, plan_id, world, obs, max_steps=700):
@@ -126,7 +141,7 @@ def test_plan_then_step_loop_reaches_the_target(learned, http):
     _, info = learned
     world = World("paper")
     obs = world.reset(seed=0)
-    before = snapshot_of(learned[0].data_dir)
+    before = snapshot_of(learned[0].store_target)
     r = http.post(f"/v1/models/{info['model_id']}/plans",
                   json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK1})
     assert r.status_code == 201, r.text
@@ -134,7 +149,7 @@ def test_plan_then_step_loop_reaches_the_target(learned, http):
     assert r.headers["location"] == f"/v1/plans/{plan['id']}"
     assert plan["feasible"] and plan["mode_sequence"] == [[0]] and plan["target"] == TASK1
     assert http.get(f"/v1/plans/{plan['id']}").json()["plan"] == plan["plan"]
-    assert len(snapshot_of(learned[0].data_dir)["tables"]["plans"]) == len(before["tables"]["plans"]) + 1
+    assert len(snapshot_of(learned[0].store_target)["tables"]["plans"]) == len(before["tables"]["plans"]) + 1
     steps, obs, traj = _close_loop(http, plan["id"], world, obs)
     assert steps[-1]["done"] and steps[-1]["success"], steps[-1]
     assert np.linalg.norm(obs.y_true[:2] - np.array([1.3, 0.6])) < 0.01
@@ -198,17 +213,17 @@ def test_task3_step_loop_pushes_the_disc_with_the_box(learned, http):
 def test_unreachable_target_is_422_with_reason_and_nothing_stored(learned, http, target, words):
     srv, info = learned
     obs = World("paper").reset(seed=0)
-    before = snapshot_of(srv.data_dir)
+    before = snapshot_of(srv.store_target)
     r = http.post(f"/v1/models/{info['model_id']}/plans",
                   json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": target})
     body = problem(r, 422, "unreachable-target")
     assert body["reason"]
-    assert snapshot_of(srv.data_dir) == before
+    assert snapshot_of(srv.store_target) == before
 
 
 def test_state_that_does_not_fit_the_model_is_422(learned, http):
     srv, info = learned
-    before = snapshot_of(srv.data_dir)
+    before = snapshot_of(srv.store_target)
     url = f"/v1/models/{info['model_id']}/plans"
     problem(http.post(url, json={"observation": [1.0, 0.5, 0.7], "joints": [0.0, -1.0], "target": TASK1}), 422)
     problem(http.post(url, json={"observation": [1.0, 0.5, 0.7, 1.6], "joints": [0.0], "target": TASK1}), 422)
@@ -216,7 +231,7 @@ def test_state_that_does_not_fit_the_model_is_422(learned, http):
             422)
     problem(http.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK1, "max_steps": 10**5}), 422,
             "limit-exceeded")
-    assert snapshot_of(srv.data_dir) == before
+    assert snapshot_of(srv.store_target) == before
 
 
 def test_restart_keeps_models_and_plans(learned, tmp_path):
@@ -241,41 +256,37 @@ def test_restart_keeps_models_and_plans(learned, tmp_path):
         assert step_after == step_before  # the controller is rebuilt from the stored plan
 
 
-def test_tampered_artifact_is_never_served(learned, tmp_path):
+def test_corrupt_artifact_marks_the_model_and_is_refused(learned):
+    """A byte flipped in the stored model: a process that loads it marks it corrupt, for every replica."""
     srv, info = learned
-    copy = tmp_path / "data"
+    engine = db.make_engine(db.default_url(srv.data_dir) if "://" not in srv.store_target else srv.store_target)
+    with engine.begin() as c:
+        data = bytearray(c.execute(sa.select(db.artifacts.c.data)).scalar_one())
+        data[len(data) // 2] ^= 0xFF
+        c.execute(db.artifacts.update().values(data=bytes(data)))
+    engine.dispose()
     srv.stop()
-    try:
-        shutil.copytree(srv.data_dir, copy)
-    finally:
-        srv.start()
-    m = next(iter((copy / "artifacts").glob("*/*.bin")))
-    data = bytearray(m.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    m.write_bytes(bytes(data))
+    srv.start()  # a process that has not loaded the model yet
     obs = World("paper").reset(seed=0)
-    with LiveServer(copy) as other, other.client() as c:
-        r = c.post(f"/v1/models/{info['model_id']}/plans",
-                   json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK1})
-        body = problem(r, 500, "artifact-corrupt")
-        assert "checksum" in body["detail"]
-        assert c.get(f"/v1/models/{info['model_id']}").status_code == 200  # metadata is still there
+    body = {"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK1}
+    with srv.client() as c:
+        detail = problem(c.post(f"/v1/models/{info['model_id']}/plans", json=body), 409, "model-corrupt")["detail"]
+        assert "corrupt" in detail and "checksum" in detail
+        m = c.get(f"/v1/models/{info['model_id']}").json()
+        assert m["state"] == "corrupt" and "checksum" in m["error"]
+        problem(c.post(f"/v1/models/{info['model_id']}/rollouts", json={"target": TASK1}), 409, "model-corrupt")
+        assert c.get("/readyz").json()["models_corrupt"] == 1
+        assert [x["id"] for x in c.get("/v1/models", params={"state": "corrupt"}).json()["items"]] == [info["model_id"]]
 
 
-def test_delete_model_then_404(learned, tmp_path):
+def test_delete_model_then_404(learned):
     srv, info = learned
-    copy = tmp_path / "data"
-    srv.stop()
-    try:
-        shutil.copytree(srv.data_dir, copy)
-    finally:
-        srv.start()
-    with LiveServer(copy) as other, other.client() as c:
+    with srv.client() as c:
         assert c.delete(f"/v1/models/{info['model_id']}").status_code == 204
         problem(c.get(f"/v1/models/{info['model_id']}"), 404, "not-found")
         problem(c.delete(f"/v1/models/{info['model_id']}"), 404)
-        assert list((copy / "artifacts").glob("*/*.bin")) == []
-        assert snapshot_of(copy)["tables"]["plans"] == []
+    snap = snapshot_of(srv.store_target)
+    assert snap["artifacts"] == [] and snap["tables"]["plans"] == [] and snap["tables"]["plan_states"] == []
 
 
 # ----------------------------------------------------------------------------- jobs: limits, cancel, crash
@@ -315,7 +326,7 @@ def test_queue_bound_429_and_cancel_really_stops(tmp_path):
         assert c.delete(f"/v1/jobs/{b['job_id']}").json()["state"] == "cancelled" and not alive(pid_b)
         assert c.delete(f"/v1/models/{b['model_id']}").status_code == 204
         text = c.get("/metrics").text
-        assert 'planshift_jobs{state="cancelled"} 2' in text
+        assert 'planshift_jobs{state="cancelled"} 2.0' in text
 
 
 def test_killed_server_leaves_no_worker_and_restart_marks_interrupted(tmp_path):
@@ -324,7 +335,6 @@ def test_killed_server_leaves_no_worker_and_restart_marks_interrupted(tmp_path):
         with srv.client() as c:
             started = c.post("/v1/models", json={"scene": "paper", "seed": 4}).json()
         pid = _running_pid(srv.data_dir, started["job_id"])
-        (srv.data_dir / "tmp" / "leftover.tmp").write_bytes(b"half an artifact")
         srv.stop(kill=True)  # SIGKILL: no shutdown handler runs
         deadline = time.monotonic() + 10
         while alive(pid) and time.monotonic() < deadline:
@@ -338,6 +348,5 @@ def test_killed_server_leaves_no_worker_and_restart_marks_interrupted(tmp_path):
             problem(c.post(f"/v1/models/{started['model_id']}/plans",
                            json={"observation": [1.0, 0.5, 0.7, 1.6], "joints": [0.0, -1.0], "target": TASK1}),
                     409, "model-not-ready")
-        assert list((srv.data_dir / "tmp").iterdir()) == []
     finally:
         srv.stop()
