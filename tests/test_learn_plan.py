@@ -171,3 +171,29 @@ def test_cli_learn_inspect_plan_run(tmp_path):
     assert res["success"] is True and res["final_error"] <= 0.01 and res["mode_sequence"] == [[0]], res
     r = _cli("plan", "--model", str(tmp_path / "nope.npz"), "--target", "0=1")
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("target", [{0: 1.3, 1: 0.6}, {2: 0.5}])
+def test_controller_continues_exactly_from_its_stored_state(model, target):
+    """The service stores Controller.to_state() as JSON after every step so that any replica takes the next
+    one: a controller rebuilt from it at *every* step must move exactly as one that was never rebuilt."""
+    from planshift.planning.controller import Controller
+    from planshift.planning.planner import Plan
+
+    world_a, world_b = World(model.scene), World(model.scene)
+    obs_a, obs_b = world_a.reset(seed=0), world_b.reset(seed=0)
+    p = plan(model, observation=obs_a.y, joints=obs_a.theta, target=target)
+    stored = json.loads(json.dumps(p.to_dict(), default=lambda v: v.tolist()))
+    one = Controller(model, p)
+    state = None
+    for _ in range(700):
+        a = one.step(obs_a.y, obs_a.theta)
+        ctl = Controller(model, Plan.from_dict(stored)) if state is None else \
+            Controller.from_state(model, Plan.from_dict(stored), state)
+        b = ctl.step(obs_b.y, obs_b.theta)
+        state = json.loads(json.dumps(ctl.to_state(), allow_nan=False))  # what the database holds
+        assert a == b
+        if a["done"]:
+            break
+        obs_a, obs_b = world_a.step(a["dtheta"]), world_b.step(b["dtheta"])
+    assert a["done"] and one.steps == ctl.steps and one.replans == ctl.replans

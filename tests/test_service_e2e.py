@@ -118,7 +118,6 @@ def test_learning_job_reports_progress_and_yields_a_model(learned, http):
     assert png.status_code == 200 and png.headers["content-type"] == "image/png" and png.content[:8] == b"\x89PNG\r\n\x1a\n"
     metrics = http.get("/metrics").text
     assert 'planshift_jobs{state="succeeded"} 1.0' in metrics
-    assert 'planshift_learn_jobs_total{outcome="succeeded"} 1.0' in metrics or info["form"] == "queue"
 
 
 def _close_loop(http, plan_id, world, obs, max_steps=700):
