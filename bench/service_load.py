@@ -136,6 +136,17 @@ def cpu_seconds(pids: list[int]) -> float:
     return total / tick
 
 
+def warm_up(urls: list[str], model_id: str) -> None:
+    """A few plans on each replica before the clock: the model's first load and the planner's first
+    solves (CasADi builds its solvers) are start-up costs, not throughput."""
+    states = start_states(4)
+    with httpx.Client(timeout=120) as c:
+        for url in urls:
+            for i, (obs, joints) in enumerate(states):
+                c.post(f"{url}/v1/models/{model_id}/plans",
+                       json={"observation": obs, "joints": joints, "target": TARGETS[i % len(TARGETS)]})
+
+
 def learn_throughput(urls: list[str], jobs: int, pids: list[int]) -> dict:
     """Submit ``jobs`` learn jobs at once (seeds 0..jobs-1) and wait for all: jobs per minute."""
     cpu0, t0 = cpu_seconds(pids), time.perf_counter()
@@ -180,6 +191,7 @@ def scale_out(a: argparse.Namespace) -> dict:
                 res = learn_throughput(urls, a.jobs, [w.pid for w in workers if w.pid])
                 out[f"learn_{n}_workers"] = res
                 out.setdefault("model_id", res["model_id"])
+            warm_up(urls, out["model_id"])  # every replica loads the model and builds its solvers first
             for n in sorted({1, a.replicas}):
                 pids = [s.pid for s in servers[:n] if s.pid]
                 cpu0 = cpu_seconds(pids)
