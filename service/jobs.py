@@ -1,9 +1,9 @@
-"""Running learning jobs: a small runner interface and the local process runner.
+"""Running learning jobs in the embedded form: the local process runner.
 
-The service talks to a :class:`JobRunner` only (``submit``, ``cancel``, ``stats``, ``shutdown``) and
-hears back through :class:`JobEvents`.  :class:`LocalProcessRunner` runs each job in its own worker
-process; a distributed queue (Celery, RQ, a Kubernetes Job per learn) can replace it by
-implementing the same four methods and calling the same events.
+Without ``PLANSHIFT_QUEUE_URL`` the server runs learning jobs itself: :class:`LocalProcessRunner`
+runs each job in its own worker process (``submit``, ``cancel``, ``stats``, ``shutdown``) and reports
+through :class:`JobEvents`.  With a queue URL, RQ does all of this instead (:mod:`service.queue`):
+its workers, timeouts, cancel and failure handling replace this module.
 
 Why processes, and why ``spawn``
 --------------------------------

@@ -25,7 +25,7 @@ import pytest
 
 from planshift.world.simulator import World
 from service.store import snapshot_of
-from service.testing import LiveServer, LiveWorker
+from service.testing import LiveServer, LiveWorker, free_port
 
 pytestmark = pytest.mark.slow
 
@@ -71,7 +71,7 @@ def cluster(tmp_path, postgres, redis_server):
            "PLANSHIFT_MAX_QUEUED_JOBS": "1", "PLANSHIFT_LOG_LEVEL": "WARNING"}
     started = []
     try:
-        worker = LiveWorker(tmp_path, env=env).start()
+        worker = LiveWorker(tmp_path, env={**env, "PLANSHIFT_METRICS_PORT": str(free_port())}).start()
         started.append(worker)
         a = LiveServer(tmp_path / "a", env=env).start()
         started.append(a)
@@ -98,6 +98,10 @@ def test_two_replicas_and_a_worker(cluster, tmp_path):
         assert running_pid(url, first["job_id"]) is None
         for c in (ca, cb):
             assert c.get(f"/v1/models/{first['model_id']}").json()["state"] == "ready"
+        # the work horse (a forked child) counted the job; the worker's own endpoint aggregates it
+        text = httpx.get(f"http://127.0.0.1:{worker.env['PLANSHIFT_METRICS_PORT']}/metrics").text
+        assert 'planshift_learn_jobs_total{outcome="succeeded"} 1.0' in text
+        assert 'planshift_learn_job_duration_seconds_count 1.0' in text
 
         # 2. a plan made on A, stepped on A and B in turn -------------------------------------------
         world = World("paper")
