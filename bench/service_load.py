@@ -9,7 +9,9 @@
 tests do) and measures the queue form: learn-job throughput with 1 worker, then with N workers
 (``--jobs`` learn jobs each, all submitted at once), and plan throughput against 1 replica, then
 against N replicas (the clients spread over them). It prints one JSON line with each figure,
-``cpu_s`` of the service's processes beside the wall time, and the ratios N/1.
+``cpu_s`` of the service's processes beside the wall time, the ratios N/1 of throughput and of
+throughput per CPU second, and the load average (on a shared machine, more processes only help when
+there are idle cores).
 
 Starts the real service (``python -m service`` under uvicorn) on a free loopback port, learns one
 model through the API (unless ``--model-id`` is given), then runs ``--clients`` threads, each with its
@@ -203,11 +205,19 @@ def scale_out(a: argparse.Namespace) -> dict:
                 w.stop()
             for s in servers:
                 s.stop()
+    for key, per in (("learn", "jobs"), ("plan", "requests")):
+        for res in (v for k, v in out.items() if k.startswith(key + "_") and isinstance(v, dict)):
+            res[f"{per}_per_cpu_s"] = round(res[per] / res["cpu_s"], 3) if res.get("cpu_s") else None
+    out["load_average"] = os.getloadavg()[0]
     if a.replicas > 1:
         n = a.replicas
         out[f"plan_rps_ratio_{n}_to_1"] = round(out[f"plan_{n}_replicas"]["rps"] / out["plan_1_replicas"]["rps"], 3)
         out[f"learn_throughput_ratio_{n}_to_1"] = round(
             out[f"learn_{n}_workers"]["jobs_per_min"] / out["learn_1_workers"]["jobs_per_min"], 3)
+        # the same per CPU second: ~1 when sharing the database and queue costs nothing extra, whatever
+        # share of the machine the run got
+        out[f"plan_per_cpu_ratio_{n}_to_1"] = round(
+            out[f"plan_{n}_replicas"]["requests_per_cpu_s"] / out["plan_1_replicas"]["requests_per_cpu_s"], 3)
     return out
 
 

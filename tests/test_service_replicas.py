@@ -15,7 +15,6 @@ One scenario, in order (each step needs the one before):
 from __future__ import annotations
 
 import os
-import signal
 import time
 from pathlib import Path
 
