@@ -5,8 +5,9 @@ One scenario, in order (each step needs the one before):
 
 1. a model learned by the worker (submitted to replica A, polled on replica B) is planned on by both
    replicas, neither restarted;
-2. a plan created on A is stepped alternately on A and B to the target, and the motion is exactly the
-   one a single process makes (B's rollout in its own world, step for step);
+2. a plan created on A (Task 2: route, touch, push) is stepped alternately on A and B to the target,
+   and the motion is exactly the one a single process makes (B's rollout in its own world, step for
+   step);
 3. RQ's job timeout fails a job with ``timeout`` (a third replica enqueues with a 3 s limit);
 4. ``DELETE /v1/jobs/{id}`` on A stops the job running on the worker before it answers;
 5. the concurrency and queue bounds hold across replicas (429 from the replica that did not queue);
@@ -28,7 +29,7 @@ from service.testing import LiveServer, LiveWorker, free_port
 
 pytestmark = pytest.mark.slow
 
-TASK1 = {"0": 1.3, "1": 0.6}
+TASK2 = {"2": 0.5}  # box to 0.5: the hand routes, touches, then pushes — a controller with state to carry
 
 
 def alive(pid: int) -> bool:
@@ -106,7 +107,7 @@ def test_two_replicas_and_a_worker(cluster, tmp_path):
         world = World("paper")
         obs = world.reset(seed=0)
         r = ca.post(f"/v1/models/{first['model_id']}/plans",
-                    json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK1})
+                    json={"observation": obs.y.tolist(), "joints": obs.theta.tolist(), "target": TASK2})
         assert r.status_code == 201, r.text
         plan = r.json()
         assert cb.get(f"/v1/plans/{plan['id']}").json()["plan"] == plan["plan"]
@@ -122,7 +123,9 @@ def test_two_replicas_and_a_worker(cluster, tmp_path):
             traj.append(obs.y.tolist())
             steps += 1
         assert s["done"] and s["success"], s
-        roll = cb.post(f"/v1/models/{first['model_id']}/rollouts", json={"target": TASK1, "seed": 0}).json()
+        states = {row[0]: row[1] for row in snapshot_of(url)["tables"]["plan_states"]}
+        assert states[plan["id"]] == steps + 1  # every step's state went through the database
+        roll = cb.post(f"/v1/models/{first['model_id']}/rollouts", json={"target": TASK2, "seed": 0}).json()
         assert roll["success"] and roll["steps"] == steps
         assert np.allclose(roll["trajectory"], traj, atol=1e-9)  # the same motion as one process makes
 
