@@ -8,7 +8,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo figures test test-fast browser bench serve bench-service docker-check clean
+.PHONY: demo figures test test-fast browser servers bench serve bench-service docker-check clean
 
 $(STAMP): pyproject.toml
 	@echo "==> [1/3] creating the virtual environment $(VENV) with $(PYTHON)"
@@ -34,10 +34,16 @@ browser:
 	  echo "==> installing chromium from Debian for the HTML replay's browser test (apt-get; needs root)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
-test: $(STAMP) browser
+# the service's tests start a real PostgreSQL and redis-server from Debian's binaries (tests/conftest.py)
+servers:
+	@{ command -v redis-server >/dev/null && ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; } || { \
+	  echo "==> installing postgresql and redis-server from Debian for the service's tests (apt-get; needs root)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql redis-server >/dev/null; }
+
+test: $(STAMP) browser servers
 	$(BIN)/python -m pytest -q
 
-test-fast: $(STAMP) browser
+test-fast: $(STAMP) browser servers
 	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: $(STAMP)
@@ -46,8 +52,9 @@ bench: $(STAMP)
 serve: $(STAMP)
 	$(BIN)/planshift serve --host 127.0.0.1 --port 8000 --data-dir data
 
-bench-service: $(STAMP)
+bench-service: $(STAMP) servers
 	$(BIN)/python bench/service_load.py
+	$(BIN)/python bench/service_load.py --replicas 2
 
 docker-check:
 	docker/check.sh
