@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import planshift
 from planshift.errors import InvalidInputError
@@ -21,7 +22,7 @@ from planshift.world.scene import Box, parse_scene
 from planshift.world.simulator import World
 
 FAST_SEEDS = list(range(9))   # every (joints, objects) pair once
-MANY_SEEDS = list(range(60))
+MANY_SEEDS = list(range(40))  # every scene bench/generalisation.py runs by default
 
 
 def _ends(o):
@@ -48,13 +49,12 @@ class _TrueReach:
         self.base = np.array(scene.arm.base)
         self.scene = scene
         self.thetas = np.random.default_rng(seed).uniform(self.lo, self.hi, size=(40_000, len(self.lo)))
-        self.hands = forward(scene, self.thetas)
+        self.tree = cKDTree(forward(scene, self.thetas))
 
     def residual(self, points) -> float:
         """The least residual over the points (0: one of them is reached)."""
         p = np.asarray(points, float).reshape(-1, 2)
-        d = np.linalg.norm(self.hands[None, :, :] - p[:, None, :], axis=2)
-        near = np.argsort(d, axis=1)[:, :3]
+        near = self.tree.query(p, k=3)[1]
         goal = np.repeat(p, 3, axis=0)
         th = self.thetas[near.ravel()].copy()
         for _ in range(300):

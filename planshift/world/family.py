@@ -225,8 +225,7 @@ def _postures(rng, scene: Scene, ws: Workspace) -> list[list[float]]:
 
 def posture_clearance(scene: Scene, theta) -> float:
     """Least distance between the hand's surface and any object's surface over its whole initial range."""
-    f = Feasibility.__new__(Feasibility)  # geometry only: no workspace needed
-    Feasibility._geometry(f, scene)
+    f = Feasibility(scene)  # geometry only: its workspace is never computed here
     s, t = f.rail(forward(scene, np.asarray(theta, float)))
     best = np.inf
     for k, o in enumerate(scene.objects):

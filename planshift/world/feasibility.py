@@ -90,7 +90,8 @@ class Feasibility:
     Parameters
     ----------
     scene : a scene whose objects share one rail line (the paper's setting).
-    workspace : the arm's :class:`Workspace` when already computed (same arm).
+    workspace : the arm's :class:`Workspace` when already computed (same arm); else it is
+        computed on first use.
 
     Raises
     ------
@@ -98,10 +99,7 @@ class Feasibility:
     """
 
     def __init__(self, scene: Scene, *, workspace: Workspace | None = None) -> None:
-        self._geometry(scene)
-        self.ws = workspace if workspace is not None else Workspace(scene)
-
-    def _geometry(self, scene: Scene) -> None:
+        self._ws = workspace
         self.scene = scene
         self.r = float(scene.arm.hand_radius)
         objs = scene.objects
@@ -119,6 +117,13 @@ class Feasibility:
         self.across = np.array([o.shape.height / 2 if isinstance(o.shape, Box) else o.shape.radius for o in objs])
         self.is_box = [isinstance(o.shape, Box) for o in objs]
         self.limits = np.array([o.rail.limits for o in objs], float).reshape(-1, 2)
+
+    @property
+    def ws(self) -> Workspace:
+        """The arm's workspace, computed on first use (geometry-only questions never need it)."""
+        if self._ws is None:
+            self._ws = Workspace(self.scene)
+        return self._ws
 
     # -- geometry ----------------------------------------------------------------------
     def world(self, s, t) -> np.ndarray:
