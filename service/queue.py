@@ -220,8 +220,21 @@ def run_learn_job(job_id: str) -> dict[str, Any]:
     model = store.get_model(job.model_id)
     rq_job = get_current_job()
     last = [0.0, ""]
+    t0 = time.monotonic()
+    # RQ raises JobTimeoutException from SIGALRM wherever the horse happens to be; code that
+    # catches broad exceptions (a library's fallback) can swallow it, and RQ then lets the horse
+    # run on for its 60 s grace.  So the deadline is also checked here, and a job past it never
+    # stores a model.
+    deadline = t0 + float(rq_job.timeout) if rq_job is not None and rq_job.timeout else None
+
+    def check_deadline() -> None:
+        if deadline is not None and time.monotonic() > deadline:
+            from rq.timeouts import JobTimeoutException
+
+            raise JobTimeoutException(f"Task exceeded maximum timeout value ({rq_job.timeout} seconds)")
 
     def progress(stage: str, fraction: float) -> None:
+        check_deadline()
         now = time.monotonic()
         stage = str(stage)[:200]
         if stage == last[1] and now - last[0] < 0.5:
@@ -235,8 +248,8 @@ def run_learn_job(job_id: str) -> dict[str, Any]:
             rq_job.meta.update({"stage": stage, "progress": min(1.0, max(0.0, f)) if f == f else 0.0})
             rq_job.save_meta()
 
-    t0 = time.monotonic()
     data, meta = learn_job({"scene": model.scene, "seed": model.seed, "budget": model.budget}, progress)
+    check_deadline()
     sha = store.job_succeeded(job_id, data=data, summary=meta.get("summary") or {})
     metrics.learn_job_done("succeeded" if sha else "dropped", time.monotonic() - t0)
     log.info("job succeeded", extra={"job_id": job_id, "sha256": sha, "size": len(data)})
