@@ -192,7 +192,8 @@ def _reach(model: Model) -> ReachDatabase:
 
     tracker = TransitionTracker(db, tip_group={m: model.tip_of_mode(m) for m in modes},
                                 group_values=lambda g, y: y[model.groups[g]], sizes=sizes,
-                                label_transition=label, base_mode=model.tip_mode(0))
+                                label_transition=label, base_mode=model.tip_mode(0),
+                                consistent=lambda m: set(model.mode_groups(m)) == set(model.chain(model.tip_of_mode(m))))
     data = disc.all_data()
     ep_prev = None
     for y, mode, ep in zip(data["y"], data["mode"], data["episode"]):

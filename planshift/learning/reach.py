@@ -154,11 +154,19 @@ class TransitionTracker:
     sizes : mode id -> |I_C| of the mode.
     label_transition : (i, j, y) -> Step, the identification of a transition i → j (III.27–III.28).
     base_mode : the mode an episode starts in (the hand alone).
+    consistent : mode id -> whether its moving groups are a prefix of the chain (the hand and
+        every pusher of every moving group).  A step in any other mode contradicts the chain
+        — under noise, an object seen moving while its pusher's step was lost in the noise —
+        and is skipped: it would otherwise end τ and restart it from that mode, and every
+        transition after it in the episode would be filed under a sequence the planner
+        never asks for (DESIGN 13; ours).  Default: every mode is consistent.
     """
 
-    def __init__(self, db: ReachDatabase, *, tip_group, group_values, sizes, label_transition, base_mode: int) -> None:
+    def __init__(self, db: ReachDatabase, *, tip_group, group_values, sizes, label_transition, base_mode: int,
+                 consistent=None) -> None:
         self.db, self.tip_group, self.group_values = db, tip_group, group_values
         self.sizes, self.label_transition, self.base_mode = sizes, label_transition, base_mode
+        self.consistent = consistent or (lambda mode: True)
         self.reset()
 
     def reset(self) -> None:
@@ -169,7 +177,7 @@ class TransitionTracker:
 
     def observe(self, mode: int | None, y: np.ndarray) -> None:
         """One step: update τ on a mode change (III.26) and store the tip group's y (III.29)."""
-        if mode is None:  # nothing moved: the configuration is still where it was
+        if mode is None or not self.consistent(mode):  # nothing moved, or a step against the chain
             return
         current = self.tau[-1]
         if mode != current:
