@@ -46,8 +46,25 @@ class ModelFormatError(PlanshiftError):
 
 
 class UnreachableTargetError(PlanshiftError):
-    """The planner refuses a target; ``reason`` says why in one sentence."""
+    """The planner refuses a target; ``reason`` says why in one sentence.
 
-    def __init__(self, reason: str) -> None:
+    Attributes
+    ----------
+    reason : str
+        The sentence.
+    kind : str
+        Which kind of refusal (DESIGN 12): ``"infeasible"`` — the learned model says the
+        target cannot be reached (outside the kinematics' reach over the observed joint
+        range, past where a pusher can follow, past where an object was seen blocked, or a
+        malformed target); ``"unexplored"`` — learning did not see enough to decide (a
+        variable, mode sequence or push direction never observed): learn with a larger budget.
+    """
+
+    KINDS = ("infeasible", "unexplored")
+
+    def __init__(self, reason: str, kind: str = "infeasible") -> None:
+        if kind not in self.KINDS:
+            raise ValueError(f"kind must be one of {self.KINDS}")
         super().__init__(reason)
         self.reason = reason
+        self.kind = kind

@@ -92,17 +92,19 @@ def test_wrong_version_is_refused(model):
 
 
 @pytest.mark.parametrize("target, words", [
-    ({3: 3.0}, "reachable region"),
-    ({0: 3.0, 1: 3.0}, "reachable region"),
-    ({2: -1.0}, "reachable region"),
+    ({3: 3.0}, "beyond what the learned kinematics reaches"),
+    ({0: 3.0, 1: 3.0}, "beyond what the learned kinematics reaches"),
+    ({2: -1.0}, "beyond what the learned kinematics reaches"),
     ({0: 1.0, 2: 0.5}, "different groups"),
     ({0: 1.0}, "part of group"),
 ])
 def test_unreachable_targets_are_refused_with_a_reason(model, start, target, words):
+    kind = "infeasible"
     if 3 in target and model.group_of(3) is None:
-        words = "never moved"
-    with pytest.raises(UnreachableTargetError, match=words):
+        words, kind = "never moved", "unexplored"
+    with pytest.raises(UnreachableTargetError, match=words) as err:
         plan(model, observation=start.y, joints=start.theta, target=target)
+    assert err.value.kind == kind
 
 
 @pytest.mark.parametrize("target", [{9: 1.0}, {2: float("nan")}, {2: float("inf")}, {}, {"x": 1.0}, {2: True}])
@@ -161,3 +163,51 @@ def test_cli_learn_inspect_plan_run(tmp_path):
         assert key in res
     r = _cli("plan", "--model", str(tmp_path / "nope.npz"), "--target", "0=1")
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+# -- reach beyond the exploration data (issue 12, DESIGN 12) ------------------------------------
+def _hand_points(model):
+    return np.vstack([pts for _, pts in model.reach.cells_of((model.tip_mode(0),))])
+
+
+def test_a_hand_target_babbling_never_visited_is_reached(model, start):
+    """The learned kinematics over the observed joint range, not the visited points, decide."""
+    from planshift.world.oracle import forward
+
+    seen = _hand_points(model)
+    lo = np.array([a for a, _ in model.scene.arm.joint_limits])
+    hi = np.array([b for _, b in model.scene.arm.joint_limits])
+    rng = np.random.default_rng(5)
+    far = None
+    for th in rng.uniform(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), (400, 2)):
+        p = forward(model.scene, th)
+        if p[1] < -0.3 and np.min(np.linalg.norm(seen - p, axis=1)) > 3 * model.reach.radius[0]:
+            far = p  # below the rail, well away from every visited point
+            break
+    assert far is not None
+    target = {0: float(far[0]), 1: float(far[1])}
+    p = plan(model, observation=start.y, joints=start.theta, target=target)
+    assert p.reach_extrapolated and p.reach_distance > 3 * model.reach.radius[0]
+    r = rollout(model, target=target, seed=0)
+    assert r["success"], r["reason"]
+
+
+def test_a_hand_target_inside_an_object_is_refused(model, start):
+    box = start.y[2]
+    with pytest.raises(UnreachableTargetError, match="inside group 1") as err:
+        plan(model, observation=start.y, joints=start.theta, target={0: float(box), 1: 0.0})
+    assert err.value.kind == "infeasible"
+
+
+def test_a_box_target_past_the_explored_pushes_is_reached(model):
+    """The box reaches as far as the hand can follow it in contact, not only where it was pushed."""
+    tau = tuple(model.tip_mode(g) for g in model.chain(1))
+    seen = max(float(np.max(pts[:, 0])) for _, pts in model.reach.cells_of(tau))
+    value = seen + 2 * model.reach.radius[1]
+    # the true hand reaches the box's left face up to a box centre of 1.65 (tests/test_scene.py)
+    assert value < 1.6, "exploration already pushed the box to the end of its range"
+    obs = World(model.scene).reset(seed=0)
+    p = plan(model, observation=obs.y, joints=obs.theta, target={2: value})
+    assert p.reach_extrapolated
+    r = rollout(model, target={2: value}, seed=0)
+    assert r["success"], r["reason"]

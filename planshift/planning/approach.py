@@ -8,10 +8,10 @@ object's present position with the learned mapping) enclose it.  So:
 
 * the via point is approached from outside, along its normal (∇F points to
   the lower mode): a *staging* point p + d·n first, then p;
-* if the segment to the staging point passes through the disc that bounds
-  the object's curves (inflated by a margin), the hand detours through a
-  waypoint beside that disc — on the side with the shorter path among the
-  waypoints lying in the hand's reachable region R (III.30).
+* the hand keeps out of the convex hull of each object's observed contacts
+  (hand centres touching it: the object grown by the hand): if the segment to
+  the staging point passes through one, the hand takes the shortest path
+  around the hulls' corners, grown by a margin, among those it can reach.
 
 Contact choice: the push moves the pusher along the mapping's direction J;
 a contact whose normal is parallel to J pushes straight, one at a corner
@@ -30,29 +30,145 @@ def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
     return c, float(np.max(np.linalg.norm(np.clip(pts, lo, hi) - c, axis=1)))
 
 
-def _segment_hits(a, b, c, r) -> bool:
-    ab = b - a
-    t = np.clip(np.dot(c - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(a + t * ab - c)) < r
+def object_polygon(model, b, y: np.ndarray) -> np.ndarray:
+    """Where the hand's centre cannot go without touching the object: a convex polygon (k, 2), CCW.
 
-
-def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, float], *, margin: float = 0.08) -> list[np.ndarray]:
-    """Waypoints from ``hand`` to ``staging`` that keep outside the object's disc.
-
-    The shortest path in the visibility graph of the hand, the staging point and 24 points
-    on the inflated circle around the object that lie in the hand's reachable region R:
-    one waypoint is not always enough (the disc overstates a box's corners).
+    The convex hull of the observed contacts moved to the object's present position — they
+    are hand centres touching the object, so the hull is the object grown by the hand
+    (the farthest 3 %, mislabelled steps under noise, are left out).  Where pushes were seen
+    from one side only, the object's depth behind that face is how far behind it the hand
+    was seen moving freely (the nearest 5 % of the hand-alone observations across the
+    face's middle, moved with the object; its extent across the face if never) — the
+    object is between.
     """
-    c, r = disc
-    r_out = r + margin
-    core = 0.85 * r  # the curves run a hand radius outside the object: its core is inside them
-    if not _segment_hits(hand, staging, c, core):
+    from scipy.spatial import ConvexHull, QhullError
+
+    gmap = model.maps[b.pushed]
+    pts = b.contacts_now(y[b.pushed_cols], gmap)
+    signs = np.sign(b.contact_dv[:, 0]) if b.contact_dv is not None and len(b.contact_dv) == len(pts) else None
+    if len(pts) >= 4:
+        r = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+        keep = r <= np.percentile(r, 97)
+        pts = pts[keep]
+        signs = signs[keep] if signs is not None else None
+    if signs is not None and len(pts) >= 2 and len(set(signs[signs != 0].tolist())) == 1:
+        n = b.push_normal(gmap, np.array([signs[signs != 0][0]]))  # out of the seen face
+        lat = np.array([-n[1], n[0]])
+        face = float(np.median(pts @ n))
+        lo, hi = np.percentile(pts @ lat, [25, 75])  # across the face's middle, not along its edges
+        free = _free_hand(model, b, y)
+        depth_of = face - free @ n
+        across = (free @ lat >= lo) & (free @ lat <= hi) & (depth_of > 0.01)
+        span = float(np.ptp(pts @ lat))
+        depth = float(np.percentile(depth_of[across], 5)) if np.count_nonzero(across) >= 5 else span
+        pts = np.vstack([pts, pts - depth * n])
+    if len(pts) >= 3:
+        try:
+            hull = ConvexHull(pts)
+            if hull.volume > 1e-4:  # (the area, in 2-D)
+                return pts[hull.vertices]
+        except (QhullError, ValueError):
+            pass
+    c, rad = object_disc(model, b, y)
+    a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    return c + rad / np.cos(np.pi / 16) * np.stack([np.cos(a), np.sin(a)], axis=1)
+
+
+def _free_hand(model, b, y: np.ndarray) -> np.ndarray:
+    """Hand positions of the lower mode (the hand moving, the object not), moved to the object's present value."""
+    key = "_free_hand"
+    cached = getattr(b, key, None)
+    gmap = model.maps[b.pushed]
+    if cached is None or cached[0] is not gmap:
+        data = model.discovery.mode_data(b.lower)["y"]
+        hand, q = data[:, b.pusher_cols], data[:, b.pushed_cols]
+        # dlower_global is linear: hand + P⁺(q_now − q) = (hand − P⁺q) + P⁺q_now
+        base = hand - np.array([gmap.dlower_global(v) for v in q]) if len(q) else np.empty((0, len(b.pusher_cols)))
+        cached = (gmap, base)
+        setattr(b, key, cached)
+    return cached[1] + gmap.dlower_global(y[b.pushed_cols])
+
+
+def obstacles(model, y: np.ndarray) -> list[np.ndarray]:
+    """The polygons of every object the hand pushes (the objects it can run into)."""
+    out = []
+    for h in model.pushed_by(0):
+        b = model.boundary_between(0, h)
+        if b is not None and h in model.maps and b.contact_x is not None and len(b.contact_x):
+            out.append(object_polygon(model, b, y))
+    return out
+
+
+def _halfplanes(poly: np.ndarray):
+    """(normals (k, 2), offsets (k,)) with n·x <= c inside, for a CCW convex polygon."""
+    e = np.roll(poly, -1, axis=0) - poly
+    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-15
+    return n, np.einsum("kd,kd->k", n, poly)
+
+
+def segment_hits(a, b, poly: np.ndarray, shrink: float = 0.005) -> bool:
+    """Does the segment a → b pass through the polygon's interior (shrunk by ``shrink``)?  Cyrus–Beck."""
+    n, c = _halfplanes(poly)
+    c = c - shrink
+    a, d = np.asarray(a, float), np.asarray(b, float) - np.asarray(a, float)
+    t0, t1 = 0.0, 1.0
+    for ni, ci in zip(n, c):
+        num, den = ci - ni @ a, ni @ d
+        if abs(den) < 1e-15:
+            if num < 0:
+                return False
+            continue
+        t = num / den
+        if den > 0:
+            t1 = min(t1, t)
+        else:
+            t0 = max(t0, t)
+        if t0 > t1:
+            return False
+    return t1 - t0 > 1e-9
+
+
+def _inside(p, poly: np.ndarray) -> bool:
+    n, c = _halfplanes(poly)
+    return bool(np.all(n @ np.asarray(p, float) <= c))
+
+
+def _grown(poly: np.ndarray, margin: float) -> list[np.ndarray]:
+    """The corners of the polygon offset outward by ``margin`` (two per vertex, one per edge normal)."""
+    n, _ = _halfplanes(poly)
+    out = []
+    for k, v in enumerate(poly):
+        out.append(v + margin * n[k - 1])
+        out.append(v + margin * n[k])
+    return out
+
+
+def route(model, hand: np.ndarray, staging: np.ndarray, polys: list[np.ndarray], *,
+          margin: float = 0.04) -> list[np.ndarray]:
+    """Waypoints from ``hand`` to ``staging`` that keep out of the objects' polygons.
+
+    The shortest path in the visibility graph of the hand, the staging point and the
+    polygons' corners grown by ``margin`` that the hand can reach (the learned kinematics
+    over the observed joint range, :mod:`planshift.learning.reach_chain`).
+    """
+    from planshift.learning.reach_chain import HAND_TOL, hand_reach
+
+    hand, staging = np.asarray(hand, float), np.asarray(staging, float)
+    # a polygon the hand is already in (it overstates the object a little) does not bind
+    # the first leg: the hand leaves it the shortest way the graph finds
+    around = [p for p in polys if not _inside(hand, p)]
+
+    def clear(a, b, first=False):
+        return not any(segment_hits(a, b, p) for p in (around if first else polys))
+
+    if clear(hand, staging, first=True):
         return [staging]
-    hand_reach = _hand_reach_points(model)
-    ring = [c + r_out * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 24, endpoint=False)]
-    if hand_reach is not None:
-        ring = [w for w in ring if np.min(np.linalg.norm(hand_reach - w, axis=1)) <= 2 * model.settings.reach_radius]
-    nodes = [np.asarray(hand, float), *ring, np.asarray(staging, float)]
+    corners = [w for p in polys for w in _grown(p, margin)]
+    if corners:
+        ok = hand_reach(model).solve_many(np.array(corners))[1] <= HAND_TOL
+        corners = [w for w, keep in zip(corners, ok) if keep]
+    nodes = [hand, *corners, staging]
     n = len(nodes)
     dist = np.full(n, np.inf)
     prev = [-1] * n
@@ -64,27 +180,18 @@ def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, 
             break
         done[i] = True
         for j in range(n):
-            if done[j] or _segment_hits(nodes[i], nodes[j], c, core):
+            if done[j] or not clear(nodes[i], nodes[j], first=i == 0):
                 continue
             d = dist[i] + float(np.linalg.norm(nodes[j] - nodes[i]))
             if d < dist[j]:
                 dist[j], prev[j] = d, i
-    if not np.isfinite(dist[-1]):  # no clear path: go out radially first, then on
-        out = c + r_out * (hand - c) / (np.linalg.norm(hand - c) + 1e-12)
-        return [out, staging]
+    if not np.isfinite(dist[-1]):  # no clear path (the hand starts inside a polygon): straight on
+        return [staging]
     path, k = [], n - 1
     while k > 0:
         path.append(nodes[k])
         k = prev[k]
     return path[::-1]
-
-
-def _hand_reach_points(model):
-    cells = list(model.reach.cells_of((model.tip_mode(0),)))
-    if cells:
-        return cells[0][1]
-    data = model.discovery.mode_data(model.tip_mode(0))["y"]
-    return data[:, model.groups[0]] if len(data) else None
 
 
 def contact_quality(model, b, point: np.ndarray, normal: np.ndarray, y: np.ndarray) -> float:

@@ -4,22 +4,36 @@ Each step reads y and θ, decides a displacement in the current planning
 space — the β-normalised step toward the current subgoal (Alg. II (c)-i) —
 and turns it into Δθ down the chain (III.11) with mode keeping (Algorithm I
 with the direction given).  Subgoals: the via point of the next transition
-(approached from outside, :mod:`planshift.planning.approach`), then "into" the
-boundary until the next group moves, and in the target mode the target.
-When the planned mode is lost (contact slipped) or progress stalls, the
-controller re-plans from the current observation; it gives up with a reason
-after a bounded number of steps or re-plans.
+(approached from outside and around the objects, :mod:`planshift.planning.approach`),
+then "into" the boundary until the next group moves, and in the target mode the target.
+
+What moved is judged with mode discovery's noise model, and the target group's value
+is filtered (:mod:`planshift.planning.monitor`), so that a push slower than the noise is
+not taken for a lost contact and a noisy reading does not push past the target.  A mode
+whose moving groups include the planned chain counts as the planned mode (a box that
+pushes the disc along still moves the box).
+
+Recovery (ours; DESIGN 11).  When a transition does not happen where planned — the
+contact slipped, the hand bumped an object on the way, progress stalled — the controller
+backs off (the hand moves out along the contact normal, or back the way it came) and
+re-plans from the current observation, which approaches again from outside and around
+the objects.  There is no fixed number of re-plans: it gives up, with the reason, when
+the step budget is spent or when several recoveries in a row brought the target no closer.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from planshift.planning.approach import object_disc, route
+from planshift.planning.approach import obstacles, route
 from planshift.errors import UnreachableTargetError
 from planshift.mapping.chain import ChainMotion
+from planshift.planning.monitor import MotionMonitor, TargetFilter
 from planshift.planning.planner import Plan, plan as make_plan
 
 STAGING = 0.05
+BACKOFF = 0.06      # how far the hand backs off before it re-plans
+MAX_FUTILE = 4      # recoveries in a row that bring the target no closer, before giving up
+TOUCH_TRAVEL = 0.15  # the hand moves at most this far into a face waiting for the object to move
 
 
 class Controller:
@@ -28,56 +42,98 @@ class Controller:
     Parameters
     ----------
     model, plan : the learned model and a plan from :func:`planshift.planning.planner.plan`.
-    tol : success when every target variable is within ``tol``.
-    max_steps, max_replans : give-up bounds.
+    tol : success when every target variable's estimate is within ``tol``.
+    max_steps : give-up bound on control steps.
+    max_replans : an optional fixed bound on re-plans (None: recoveries end when futile).
     """
 
-    def __init__(self, model, plan: Plan, *, tol: float = 0.004, max_steps: int = 600, max_replans: int = 8) -> None:
+    def __init__(self, model, plan: Plan, *, tol: float = 0.004, max_steps: int = 600,
+                 max_replans: int | None = None) -> None:
         self.model, self.plan = model, plan
         self.tol, self.max_steps, self.max_replans = tol, max_steps, max_replans
         self.motion = ChainMotion(model)
+        self.monitor = MotionMonitor(model)
         self.steps = 0
         self.replans = 0
         self.modes_seen: list[list[int]] = []
-        self._y_prev = None
+        self._filter: TargetFilter | None = None
+        self._cmd = None          # displacement of the target group commanded last step
+        self._hand_prev = None
+        self._futile, self._best_error = 0, np.inf
         self._reset_stage()
 
     # -- state -----------------------------------------------------------------------------
     def _reset_stage(self) -> None:
         self.k = 0                 # index into the chain: groups chain[0..k] are moving
         self.chain = self.model.chain(self.plan.group)
-        self.sub = "route"         # route → touch → (next k) … → target
+        self.sub = "route"         # route → touch → (next k) … → target; backoff before a re-plan
         self.ways = None
         self.anchors: dict = {}
-        self.best, self.since, self.lost = np.inf, 0, 0
+        self.best, self.since, self.unseen, self.touch_travel = np.inf, 0, 0, 0.0
         if len(self.chain) == 1:
             self.sub = "target"
 
-    def _replan(self, y, theta, why: str) -> dict | None:
+    def _recover(self, y, why: str, away=None) -> dict | None:
+        """Back off (the hand moves ``away``, or back the way it came), then re-plan — or give up."""
         self.replans += 1
-        if self.replans > self.max_replans:
+        err = self.error()
+        if err < self._best_error - 0.002:
+            self._best_error, self._futile = err, 0
+        else:
+            self._futile += 1
+        if self.max_replans is not None and self.replans > self.max_replans:
             return {"done": True, "success": False, "reason": f"gave up after {self.max_replans} re-plans ({why})"}
+        if self._futile > MAX_FUTILE:
+            return {"done": True, "success": False,
+                    "reason": f"gave up: {self._futile} recoveries in a row brought the target no closer ({why})"}
+        hand = y[self.model.groups[0]]
+        if away is None and self._hand_prev is not None:
+            away = self._hand_prev - hand
+        self._why = why
+        if away is None or float(np.linalg.norm(away)) < 1e-9:
+            return self._replan(y)
+        self.sub, self._back = "backoff", 0
+        self.ways = [hand + BACKOFF * np.asarray(away, float) / float(np.linalg.norm(away))]
+        return None
+
+    def _replan(self, y) -> dict | None:
         try:
-            self.plan = make_plan(self.model, observation=y, joints=theta, target=self.plan.target)
+            self.plan = make_plan(self.model, observation=y, joints=self._theta, target=self.plan.target)
         except UnreachableTargetError as exc:
             return {"done": True, "success": False, "reason": f"re-plan refused: {exc.reason}"}
         self._reset_stage()
         return None
 
-    def error(self, y) -> float:
-        return float(max(abs(y[i] - v) for i, v in self.plan.target.items()))
+    def error(self, y=None) -> float:
+        """Largest distance of the target variables from the target (their filtered estimate)."""
+        if self._filter is None:
+            if y is None:
+                return np.inf
+            return float(max(abs(y[i] - v) for i, v in self.plan.target.items()))
+        return float(np.max(np.abs(self._filter.x - self._goal)))
 
     # -- one step ------------------------------------------------------------------------------
     def step(self, observation, joints) -> dict:
         m = self.model
         y = np.asarray(observation, float)
         theta = np.asarray(joints, float)
-        mode = m.classify(self._y_prev, y) if self._y_prev is not None else None
-        self._y_prev = y.copy()
+        self._theta = theta
+        mode = self.monitor.update(y)
+        idx = m.groups[self.plan.group]
+        if self._filter is None:
+            self._goal = np.array([self.plan.target[i] for i in idx])
+            self._filter = TargetFilter(m.discovery.noise_[idx], y[idx])
+        else:
+            moved_alone = self._cmd is None and mode is not None and self.plan.group in m.mode_groups(mode)
+            if moved_alone:  # moved although not driven (pushed along, bumped): follow the readings
+                self._filter = TargetFilter(m.discovery.noise_[idx], y[idx])
+            else:
+                self._filter.update(y[idx], self._cmd)
+        self._cmd = None
         if mode is not None and (not self.modes_seen or self.modes_seen[-1] != m.mode_groups(mode)):
             self.modes_seen.append(m.mode_groups(mode))
         out = {"mode": m.mode_groups(mode) if mode is not None else None, "stage": self.sub, "replans": self.replans}
-        if self.error(y) <= self.tol and self.sub == "target":
+        if self.error() <= self.tol and self.sub == "target":
             return {**out, "dtheta": [0.0] * len(theta), "done": True, "success": True}
         self.steps += 1
         if self.steps > self.max_steps:
@@ -87,32 +143,53 @@ class Controller:
         if verdict is not None:
             return {**out, "dtheta": [0.0] * len(theta), **verdict}
         dtheta = self._act(y, theta)
+        self._hand_prev = y[m.groups[0]].copy()
         return {**out, "stage": self.sub, "dtheta": [float(v) for v in dtheta], "done": False}
+
+    def _depth(self, mode) -> int:
+        """The deepest k such that the chain's groups 0..k all move in ``mode`` (−1: not even the hand)."""
+        gs = set(self.model.mode_groups(mode))
+        k = -1
+        while k + 1 < len(self.chain) and self.chain[k + 1] in gs:
+            k += 1
+        return k
 
     def _advance(self, y, theta, mode) -> dict | None:
         m = self.model
         chain, k = self.chain, self.k
+        if self.sub == "backoff":
+            self._back += 1
+            if np.linalg.norm(y[m.groups[0]] - self.ways[0]) < 0.01 or self._back > 8:
+                return self._replan(y)
+            return None
+        depth = self._depth(mode) if mode is not None else None
+        outside = mode is not None and not set(m.mode_groups(mode)) <= set(chain)
         if self.sub in ("route", "touch"):
             # the planned transition happened — possibly straight into a deeper mode of the
             # chain (the object was already touching the next one): skip to that stage
-            deeper = [j for j in range(k + 1, len(chain)) if mode is not None and mode == m.tip_mode(chain[j])]
-            if deeper:
-                for j in range(k, deeper[0]):
+            if depth is not None and depth > k:
+                for j in range(k, depth):
                     lower, nxt = chain[j], chain[j + 1]
                     self.anchors[lower] = (y[m.groups[lower]].copy(), y[m.groups[nxt]].copy())
-                self.k = deeper[0]
+                self.k = depth
                 self.sub = "target" if self.k == len(chain) - 1 else "route"
-                self.ways, self.best, self.since, self.lost = None, np.inf, 0, 0
+                self.ways, self.best, self.since, self.unseen, self.touch_travel = None, np.inf, 0, 0, 0.0
                 return None
-            if mode is not None and mode != m.tip_mode(chain[k]) and self.sub == "route":
-                return self._replan(y, theta, "an unplanned transition happened on the way")
-        else:
-            if mode is not None and mode != m.tip_mode(chain[-1]):
-                self.lost += 1
-                if self.lost >= 3:
-                    return self._replan(y, theta, "the planned mode was lost")
-            elif mode is not None:
-                self.lost = 0
+            if outside:
+                return self._recover(y, "an unplanned transition happened on the way")
+            if self.sub == "touch" and self.touch_travel > TOUCH_TRAVEL:
+                return self._recover(y, "the planned transition did not happen", away=self._touch_n)
+        if (self.sub == "target" and len(chain) > 1) or (self.sub in ("route", "touch") and k > 0):
+            # pushing: the chain up to the tip must be seen moving; a slow push may go unseen
+            # a few steps under noise (MotionMonitor.patience)
+            need = len(chain) - 1 if self.sub == "target" else k
+            if depth is not None and depth >= need:
+                self.unseen = 0
+            else:
+                self.unseen += 1
+                if self.unseen >= self.monitor.patience(m.settings.object_step):
+                    n = self.plan.via_points[0]["normal"] if self.plan.via_points else None
+                    return self._recover(y, "the planned mode was lost", away=n)
         # progress watchdog
         d = self._distance(y)
         if d < self.best - 0.002:
@@ -120,15 +197,15 @@ class Controller:
         else:
             self.since += 1
             if self.since > 25:
-                return self._replan(y, theta, "no progress")
+                return self._recover(y, "no progress")
         return None
 
     def _distance(self, y) -> float:
         if self.sub == "target":
-            return self.error(y)
+            return self.error()
         if self.sub == "route" and self.ways:
             return float(np.linalg.norm(y[self.model.groups[self.chain[self.k]]] - self.ways[0]))
-        return float(self.steps)  # touch: progress is the step count; the watchdog bounds it
+        return -self.touch_travel  # touch: moving into the face is progress; TOUCH_TRAVEL bounds it
 
     def _act(self, y, theta) -> np.ndarray:
         m, st = self.model, self.model.settings
@@ -136,7 +213,13 @@ class Controller:
         tip = chain[k]
         ytip = y[m.groups[tip]]
         beta = st.hand_step if tip == 0 else st.object_step
+        if self.sub == "backoff":
+            d = self.ways[0] - y[m.groups[0]]
+            dist = float(np.linalg.norm(d))
+            return self.motion.step(y, theta, 0, d / max(dist, 1e-12) * min(st.hand_step, dist), keep=False).dtheta
         if self.sub == "target":
+            if tip == self.plan.group:
+                ytip = self._filter.x.copy()  # the estimate, not the noisy reading
             d = np.array([self.plan.target[i] for i in m.groups[tip]]) - ytip
             dist = float(np.linalg.norm(d))
             if tip == 0 and self.ways is None:  # the hand alone: around the objects it could touch
@@ -148,7 +231,11 @@ class Controller:
                 d = self.ways[0] - ytip
                 dist = float(np.linalg.norm(d))
             step = d / max(dist, 1e-12) * min(beta, dist)  # Alg. II (c)-i
-            return self.motion.step(y, theta, tip, step, anchors=self.anchors).dtheta
+            r = self.motion.step(y, theta, tip, step, anchors=self.anchors,
+                                 allow_touch=self._in_the_way(y, tip, ytip + d) if tip != 0 else frozenset())
+            if tip == self.plan.group:
+                self._cmd = r.dy[tip]
+            return r.dtheta
         v = self.plan.via_points[k]
         b = m.boundary_between(tip, chain[k + 1])
         # Alg. II (b): the via point moves with the object it is on (k† from the current y)
@@ -157,7 +244,7 @@ class Controller:
         if self.sub == "route":
             if self.ways is None:
                 if tip == 0:
-                    self.ways = route(m, ytip, point + STAGING * n, object_disc(m, b, y))
+                    self.ways = route(m, ytip, point + STAGING * n, obstacles(m, y))
                 else:
                     self.ways = [point + STAGING * n]
             d = self.ways[0] - ytip
@@ -171,8 +258,24 @@ class Controller:
             step = d / max(dist, 1e-12) * min(beta, dist)
             return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors).dtheta
         # touch: into the boundary until the next group moves
+        self.touch_travel += 0.5 * beta
         return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n,
                                 allow_touch=frozenset({chain[k + 1]}), anchors=self.anchors).dtheta
+
+    def _in_the_way(self, y, tip, goal) -> frozenset:
+        """The groups the tip must push along to reach ``goal``: those whose observed contact
+        with the tip, at their present position, lies between the tip and the goal."""
+        m = self.model
+        out = set()
+        now = y[m.groups[tip]]
+        for h in m.pushed_by(tip):
+            b = m.boundary_between(tip, h)
+            if b is None or h not in m.maps or b.contact_x is None or not len(b.contact_x):
+                continue
+            c = np.median(b.contacts_now(y[b.pushed_cols], m.maps[h]), axis=0)
+            if float((c - now) @ (np.asarray(goal) - c)) > 0:
+                out.add(h)
+        return frozenset(out)
 
     def _object_shift(self, b, y, v) -> np.ndarray:
         """How far the via point moved since planning because its object moved (III.11)."""
@@ -183,14 +286,7 @@ class Controller:
         return self.model.maps[b.pushed].dlower_global(delta)
 
     def _hand_route(self, y, goal):
-        m = self.model
-        ways = [goal]
-        for h in m.pushed_by(0):
-            b = m.boundary_between(0, h)
-            if b is None or h not in m.maps:
-                continue
-            ways = route(m, y[m.groups[0]], goal, object_disc(m, b, y), margin=0.06)
-        return ways
+        return route(self.model, y[self.model.groups[0]], goal, obstacles(self.model, y), margin=0.06)
 
 
 def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> dict:

@@ -9,13 +9,18 @@
    region R_τ†(g) (III.30) holds the target.  Where no cell with exactly
    those bins holds it, neighbouring bins are accepted (the reach of a push
    hardly depends on where in a 0.1 bin the object started; ours, labelled
-   ``reach_relaxed`` in the plan).
+   ``reach_relaxed`` in the plan).  Where no cell holds it, the reach is
+   extrapolated through the chain (DESIGN 12, :mod:`planshift.learning.reach_chain`):
+   the hand by the learned kinematics over the observed joint range; an object
+   as far as the hand can follow the chain in contact (``reach_extrapolated``).
+   τ† need not be in T as a whole when each of its transitions was observed.
 4. Via points: for every transition, the discrete boundary parameter is
    refined by a CasADi/IPOPT NLP — the shortest motion in the planning space
    to a point on F = 0, near the curve z(s) within the chosen cell of s.
 
 A target that cannot be reached is refused with a one-sentence reason, before
-any motion: :class:`planshift.errors.UnreachableTargetError`.
+any motion: :class:`planshift.errors.UnreachableTargetError`, whose ``kind`` tells
+"infeasible for the learned model" from "unexplored: learn with a larger budget".
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ import numpy as np
 from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
+from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
 from planshift.validation import finite_vector
 
 
@@ -44,7 +50,8 @@ class Plan:
     via_points: list[dict]
     predicted: list[dict]
     reach_relaxed: bool = False
-    reach_distance: float = 0.0
+    reach_distance: float | None = 0.0
+    reach_extrapolated: bool = False
     timings_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -60,6 +67,7 @@ class Plan:
             "predicted": self.predicted,
             "reach_relaxed": self.reach_relaxed,
             "reach_distance": self.reach_distance,
+            "reach_extrapolated": self.reach_extrapolated,
         }
 
 
@@ -100,7 +108,8 @@ def plan(model, *, observation, joints, target) -> Plan:
     owners = {model.group_of(i) for i in idx}
     if None in owners:
         never = [i for i in idx if model.group_of(i) is None]
-        raise UnreachableTargetError(f"observation variable(s) {never} never moved during learning, so nothing is known to move them")
+        raise UnreachableTargetError(f"observation variable(s) {never} never moved during learning, so nothing "
+                                     "is known to move them: learn with a larger budget", kind="unexplored")
     if len(owners) != 1:
         raise UnreachableTargetError(f"indices {idx} belong to different groups {sorted(owners)}; a target must be one group")
     group = owners.pop()
@@ -108,8 +117,12 @@ def plan(model, *, observation, joints, target) -> Plan:
         raise UnreachableTargetError(f"indices {idx} are only part of group {model.groups[group]}; give a value for each of its variables")
     chain = model.chain(group)
     tau = tuple(model.tip_mode(g) for g in chain)
-    if None in tau or tau not in model.reach.transitions:
-        raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed")
+    if None in tau:
+        raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed: "
+                                     "learn with a larger budget", kind="unexplored")
+    if tau not in model.reach.transitions and not _links_observed(model, chain):
+        raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed: "
+                                     "learn with a larger budget", kind="unexplored")
     goal = np.array([tgt[i] for i in model.groups[group]])
     # step 3: g† — bins of the current positions, boundary parameters whose R holds the target
     want_bins = tuple(bin_label(y[model.groups[h]], model.settings.bin_width) for h in chain[1:])
@@ -122,17 +135,52 @@ def plan(model, *, observation, joints, target) -> Plan:
         score = (off, dist)
         if best is None or score < best[0]:
             best = (score, g, dist)
-    if best is None:
-        raise UnreachableTargetError(
-            f"target {_fmt(goal)} for group {group} lies outside every reachable region estimated during exploration")
-    (off, _), g, dist = best
+    if len(chain) == 1:  # the hand: reach from the learned kinematics (DESIGN 12)
+        inside = inside_object(model, y, goal)
+        if inside is not None:
+            raise UnreachableTargetError(f"target {_fmt(goal)} for the hand lies inside group {inside} "
+                                         "at its present position")
+        if best is None:
+            miss = hand_reach(model).residual(goal)
+            if miss > HAND_TOL:
+                raise UnreachableTargetError(
+                    f"target {_fmt(goal)} for the hand is {miss:.3g} beyond what the learned kinematics "
+                    "reaches over the observed joint range")
     t1 = time.perf_counter()
+    g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
     via, predicted = _via_points(model, y, chain, g, goal)
+    if best is None and len(chain) > 1:
+        # outside the observed R: reachable when the hand can follow the whole chain in
+        # contact (DESIGN 12) — the via point of the first link was chosen for that
+        miss = float(via[0].get("end_outside_reach", 0.0))
+        if miss > HAND_TOL:
+            raise UnreachableTargetError(
+                f"target {_fmt(goal)} for group {group} needs the hand {miss:.3g} beyond what the learned "
+                "kinematics reaches over the observed joint range, pushing along the chain")
     t2 = time.perf_counter()
+    if best is not None:
+        (off, _), dist = best[0], best[2]
+    else:  # how far past the observed data the target lies
+        off, dist = 0, min((float(np.min(np.linalg.norm(pts - goal, axis=1))) for _, pts in model.reach.cells_of(tau)),
+                           default=None)
     return Plan(target=tgt, group=group, target_mode=tau[-1], tau=tau, g=g,
                 mode_sequence=[model.mode_groups(m) for m in tau], via_points=via, predicted=predicted,
-                reach_relaxed=off > 0, reach_distance=round(dist, 5),
+                reach_relaxed=off > 0, reach_distance=None if dist is None else round(dist, 5), reach_extrapolated=best is None,
                 timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
+
+
+def _links_observed(model, chain) -> bool:
+    """Every transition of the chain was seen, in some episode (a boundary with contacts).
+
+    T (III.26) keeps whole sequences; under noise a mode seen a few times may have been
+    entered only after a spurious step, so its sequence is missing from T although each
+    of its transitions was observed.  Consistent with the chain, they still make τ (ours).
+    """
+    for pusher, pushed in zip(chain, chain[1:]):
+        b = model.boundary_between(pusher, pushed)
+        if b is None or b.contact_x is None or not len(b.contact_x) or pushed not in model.maps:
+            return False
+    return True
 
 
 def _fmt(v) -> str:
@@ -155,7 +203,8 @@ def _via_points(model, y, chain, g, goal):
         pusher, pushed = links[k]
         b = model.boundary_between(pusher, pushed)
         if b is None or b.contact_x is None or not len(b.contact_x) or pushed not in model.maps:
-            raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}")
+            raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}: "
+                                         "learn with a larger budget", kind="unexplored")
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
         point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
@@ -194,7 +243,8 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     signs = np.sign(b.contact_dv)
     match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
     if not np.any(match):
-        raise UnreachableTargetError("no push in the needed direction was ever observed")
+        raise UnreachableTargetError(f"no push of group {b.pushed} in the needed direction was ever observed: "
+                                     "learn with a larger budget", kind="unexplored")
     n_out = b.push_normal(gmap, np.sign(want) if np.any(want) else signs[match][0])
     u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
     straight = np.abs(u @ -n_out) > 0.9 if seen.shape[1] > 1 else np.ones(len(seen), bool)
@@ -214,13 +264,13 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
             q = c_n * n_out + l * lat
             miss = 0.0
             if pushed_total is not None and b.pusher == 0:
-                end = q + gmap.dlower_global(pushed_total)
-                miss = max(0.0, model.reach.distance((model.tip_mode(0),), (), end) - model.reach.radius[0])
-            score = (round(miss, 3), abs(l - c_l))
+                path = hand_reach(model).path_points(q, q + gmap.dlower_global(pushed_total))
+                miss = float(np.max(hand_reach(model).solve_many(path)[1]))
+            score = (round(max(miss - HAND_TOL, 0.0), 3), abs(l - c_l))
             if best is None or score < best[0]:
-                best = (score, q)
+                best = (score, q, miss)
         p0 = best[1]
-        info_reach = best[0][0]
+        info_reach = best[2]
     else:
         p0 = np.median(cand, axis=0)
         info_reach = 0.0

@@ -1,0 +1,148 @@
+"""Reachable regions beyond the exploration data, through the learned chain (DESIGN 12; ours).
+
+III.26–III.30 take a group's reachable region R_τ(g) from exploration data alone: the
+R_r-balls around the observations of the group while it was at the tip of τ.  A target a
+little past the farthest observed push — or a hand target babbling happened not to
+visit — is then refused, although the learned mappings say it can be reached.  Here the
+reach is extrapolated through the learned models, with the observed data as evidence:
+
+* **the hand** reaches a point when the learned kinematic map θ → hand puts it there for
+  some θ in the joint range seen while learning.  The map's model class is exact for a
+  revolute arm (:mod:`planshift.mapping.kinematic`), so over the observed joint range it
+  is as good as the data.  Solved by bounded Gauss–Newton from the nearest points of a
+  dense sample of that range (:class:`HandReach`);
+* **an object** reaches as far as its pusher can follow it in contact: an observed
+  contact (pusher at u_c, object at q_c) that pushed the object the needed way, moved with
+  the global contact mapping (III.11) to an object value v, puts the pusher at
+  u_c + P⁺(v − q_c).  The push is possible when every point of the pusher's path, from
+  that contact at the object's present value to the one at v, is reachable for the pusher
+  — for the hand by :class:`HandReach`, for an object pusher by the same rule one link
+  down (the planner's via-point chain does this, top down).
+
+A hand point inside an object — within the region its observed contacts enclose, at
+its present position (:func:`planshift.planning.approach.object_polygon`) — is not a
+place the hand can be without pushing it (:func:`inside_object`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: residual of the kinematic inverse below which a hand point counts as reachable
+HAND_TOL = 5e-3
+_GRID_POINTS = 40_000  # size of the joint-range sample that seeds the inverse
+
+
+class HandReach:
+    """Where the learned kinematics puts the hand over the observed joint range.
+
+    Parameters
+    ----------
+    kin : a fitted :class:`planshift.mapping.kinematic.KinematicMap` (``theta_min_``,
+        ``theta_max_`` are the observed joint range).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from planshift.mapping.kinematic import KinematicMap
+    >>> th = np.random.default_rng(0).uniform([-1, -2], [1, 0], (400, 2))
+    >>> hand = np.stack([np.cos(th[:, 0]) + np.cos(th.sum(1)), np.sin(th[:, 0]) + np.sin(th.sum(1))], 1)
+    >>> hr = HandReach(KinematicMap().fit(th, hand))
+    >>> hr.residual([1.5, 0.5]) < 1e-3, hr.residual([3.0, 0.0]) > 0.9
+    (True, True)
+    """
+
+    def __init__(self, kin) -> None:
+        from scipy.spatial import cKDTree
+
+        self.kin = kin
+        lo, hi = np.asarray(kin.theta_min_, float), np.asarray(kin.theta_max_, float)
+        n = len(lo)
+        per = max(2, int(round(_GRID_POINTS ** (1.0 / n))))
+        if per ** n <= 1.5 * _GRID_POINTS:  # a grid (deterministic, covers the corners)
+            axes = [np.linspace(a, b, per) for a, b in zip(lo, hi)]
+            theta = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+        else:
+            theta = lo + (hi - lo) * np.random.default_rng(0).random((_GRID_POINTS, n))
+        self.theta = theta
+        self.points = kin.predict(theta)
+        self.tree = cKDTree(self.points)
+        self.lo, self.hi = lo, hi
+
+    def solve_many(self, points, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+        """(θ (N, n), residual (N,)) for hand points (N, 2): projected damped Gauss–Newton
+        on the learned map, started from the nearest sample of the joint range, and for
+        the points left outside from the next nearest ones (a bound can stall one start)."""
+        P = np.atleast_2d(np.asarray(points, float))
+        _, idx = self.tree.query(P, k=4)
+        th, r = self._gauss_newton(P, self.theta[idx[:, 0]], iterations)
+        for k in range(1, idx.shape[1]):
+            bad = np.flatnonzero(r > HAND_TOL)
+            if not len(bad):
+                break
+            th2, r2 = self._gauss_newton(P[bad], self.theta[idx[bad, k]], iterations)
+            better = r2 < r[bad]
+            th[bad[better]], r[bad[better]] = th2[better], r2[better]
+        return th, r
+
+    def _gauss_newton(self, P, th, iterations):
+        th = th.copy()
+        for _ in range(iterations):
+            e = P - self.kin.predict(th)
+            if float(np.max(np.linalg.norm(e, axis=1))) < 1e-7:
+                break
+            J = self.kin.jacobian(th)                                  # (N, 2, n)
+            A = J @ np.transpose(J, (0, 2, 1)) + 1e-6 * np.eye(J.shape[1])
+            step = np.einsum("kdn,kd->kn", J, np.linalg.solve(A, e[..., None])[..., 0])
+            th = np.clip(th + step, self.lo, self.hi)
+        return th, np.linalg.norm(P - self.kin.predict(th), axis=1)
+
+    def residual(self, point) -> float:
+        """How far ``point`` lies outside the hand's reach (below HAND_TOL: reachable)."""
+        return float(self.solve_many(point)[1][0])
+
+    def solve(self, point) -> tuple[np.ndarray, float]:
+        """Joint angles in the observed range putting the hand nearest ``point``, and the distance left."""
+        th, r = self.solve_many(point)
+        return th[0], float(r[0])
+
+    @staticmethod
+    def path_points(a, b, spacing: float = 0.03) -> np.ndarray:
+        """Points along the segment a → b (a push keeps the hand on it)."""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / spacing)) + 1)
+        return a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+
+    def path_residual(self, a, b, spacing: float = 0.03) -> float:
+        """The largest residual along the segment a → b."""
+        return float(np.max(self.solve_many(self.path_points(a, b, spacing))[1]))
+
+
+def hand_reach(model) -> HandReach:
+    """The model's :class:`HandReach` (built on first use; not stored in the model file)."""
+    hr = getattr(model, "_hand_reach", None)
+    if hr is None or hr.kin is not model.kin:
+        hr = HandReach(model.kin)
+        model._hand_reach = hr
+    return hr
+
+
+def inside_object(model, y: np.ndarray, point, margin: float = 0.01) -> int | None:
+    """The group whose learned extent at its present value holds ``point`` (or None).
+
+    The extent is :func:`planshift.planning.approach.object_polygon`: the hull of the
+    observed contacts — hand centres touching the object, so the object grown by the hand
+    — so a hand centre more than ``margin`` inside it would overlap the object.
+    """
+    from planshift.planning.approach import object_polygon
+
+    p = np.asarray(point, float).reshape(-1)
+    for h in model.pushed_by(0):
+        b = model.boundary_between(0, h)
+        if b is None or h not in model.maps or b.contact_x is None or len(b.contact_x) < 4:
+            continue
+        poly = object_polygon(model, b, y)
+        e = np.roll(poly, -1, axis=0) - poly
+        n = np.stack([e[:, 1], -e[:, 0]], axis=1) / (np.linalg.norm(e, axis=1, keepdims=True) + 1e-15)
+        if float(np.max(n @ p - np.einsum("kd,kd->k", n, poly))) < -margin:  # CCW: n·x <= n·v inside
+            return h
+    return None
