@@ -25,7 +25,8 @@ call on a model, which builds the CasADi solvers).
 
 One model per seed, learned with the default budget and cached in a temp directory keyed by the
 seed and a hash of the library's source, so re-running after a code change relearns but re-running
-the bench does not.  ``--quick`` runs seeds 0–2.
+the bench does not.  ``--quick`` runs seeds 0–2.  ``--noise SIGMA`` learns and runs on the paper scene
+with that observation noise (its own cache entries).
 """
 from __future__ import annotations
 
@@ -58,17 +59,18 @@ BOX_RANGE, DISC_RANGE = (0.35, 1.2), (1.65, 1.9)
 
 
 # -- model cache (shared with bench/learn_time.py) ---------------------------------------------
-#: modules that cannot change what is learned (presentation and command line)
-_NOT_LEARNING = {"figures.py", "demo.py", "cli.py", "cli_learn.py", "cli_plan.py", "cli_serve.py"}
+#: subpackages that cannot change what is learned (presentation and command line)
+_NOT_LEARNING = {"figures", "cli"}
 
 
 def source_hash() -> str:
     """Hash of the library's source: a cached model is only reused by the code that learned it."""
     h = hashlib.sha1()
-    for p in sorted((ROOT / "planshift").glob("*.py")):
-        if p.name in _NOT_LEARNING:
+    for p in sorted((ROOT / "planshift").rglob("*.py")):
+        rel = p.relative_to(ROOT / "planshift")
+        if rel.parts[0] in _NOT_LEARNING:
             continue
-        h.update(p.name.encode())
+        h.update(str(rel).encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
 
@@ -79,17 +81,26 @@ def cache_dir() -> Path:
     return d
 
 
-def cache_path(seed: int, src: str | None = None) -> Path:
-    return cache_dir() / f"paper-seed{seed}-{src or source_hash()}.npz"
+def cache_path(seed: int, src: str | None = None, noise: float | None = None) -> Path:
+    tag = "" if noise is None else f"-noise{noise:g}"
+    return cache_dir() / f"paper{tag}-seed{seed}-{src or source_hash()}.npz"
 
 
-def get_model(seed: int, *, fresh: bool = False):
-    """The default-budget model of ``seed``: from the cache, or learned (and cached)."""
+def paper_scene(noise: float | None = None):
+    from planshift.world.scene import load_scene
+
+    scene = load_scene("paper")
+    return scene if noise is None else scene.with_overrides(noise=noise)
+
+
+def get_model(seed: int, *, fresh: bool = False, noise: float | None = None):
+    """The default-budget model of ``seed`` (on the paper scene, at observation noise ``noise``
+    if given): from the cache, or learned (and cached)."""
     from planshift.errors import ModelFormatError
     from planshift.learning.protocol import learn
     from planshift.learning.model import Model
 
-    path = cache_path(seed)
+    path = cache_path(seed, noise=noise)
     if path.exists() and not fresh:
         try:
             return Model.load(path), 0.0, True
@@ -97,7 +108,7 @@ def get_model(seed: int, *, fresh: bool = False):
             pass  # a stale or broken cache entry: learn again
     t0 = time.perf_counter()
     with stdout_to_stderr():  # stdout is for the JSON lines only
-        model = learn("paper", seed=seed)
+        model = learn(paper_scene(noise), seed=seed)
     model.save(path)
     return model, time.perf_counter() - t0, False
 
@@ -261,6 +272,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plan-repeats", type=int, default=5, help="timed plan() calls per run (default 5)")
     ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset of " + ",".join(KINDS))
     ap.add_argument("--fresh", action="store_true", help="relearn even if a cached model exists")
+    ap.add_argument("--noise", type=float, default=None,
+                    help="observation noise σ of the paper scene (default: the preset's)")
     ap.add_argument("--details", default=None, help="also write every run as JSON lines to this file")
     args = ap.parse_args(argv)
     seeds = [0, 1, 2] if args.quick else parse_seeds(args.seeds)
@@ -274,7 +287,7 @@ def main(argv=None) -> int:
     models = []
     t_all = time.perf_counter()
     for seed in seeds:
-        model, learn_s, cached = get_model(seed, fresh=args.fresh)
+        model, learn_s, cached = get_model(seed, fresh=args.fresh, noise=args.noise)
         models.append(model)
         sys.stderr.write(f"seed {seed}: model {'from cache' if cached else f'learned in {learn_s:.1f} s'}; "
                          f"groups {model.groups}\n")
