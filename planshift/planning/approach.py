@@ -31,47 +31,43 @@ def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def object_polygon(model, b, y: np.ndarray) -> np.ndarray:
-    """Where the hand's centre cannot go without touching the object: a convex polygon (k, 2), CCW.
+    """Where the hand's centre cannot go without touching the object: a rectangle (4, 2), CCW.
 
-    The convex hull of the observed contacts moved to the object's present position — they
-    are hand centres touching the object, so the hull is the object grown by the hand
-    (the farthest 3 %, mislabelled steps under noise, are left out).  Where pushes were seen
-    from one side only, the object's depth behind that face is how far behind it the hand
-    was seen moving freely (the nearest 5 % of the hand-alone observations across the
-    face's middle, moved with the object; its extent across the face if never) — the
-    object is between.
+    The observed contacts, moved to the object's present position, are hand centres
+    touching it.  Along the push axis (the direction the mapping moves the hand to push
+    the object forward) the rectangle runs between the two faces — each the median
+    contact of the pushes from that side — and across it over the contacts' spread (1st
+    to 99th percentile): the object grown by the hand, robust to the few mislabelled
+    steps noise leaves.  Where pushes were seen from one side only, the object's depth
+    behind that face is how far behind it the hand was seen moving freely (the nearest
+    5 % of the hand-alone observations across the face's middle, moved with the object;
+    its extent across the face if never) — the object is in between.
     """
-    from scipy.spatial import ConvexHull, QhullError
-
     gmap = model.maps[b.pushed]
     pts = b.contacts_now(y[b.pushed_cols], gmap)
-    signs = np.sign(b.contact_dv[:, 0]) if b.contact_dv is not None and len(b.contact_dv) == len(pts) else None
-    if len(pts) >= 4:
-        r = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
-        keep = r <= np.percentile(r, 97)
-        pts = pts[keep]
-        signs = signs[keep] if signs is not None else None
-    if signs is not None and len(pts) >= 2 and len(set(signs[signs != 0].tolist())) == 1:
-        n = b.push_normal(gmap, np.array([signs[signs != 0][0]]))  # out of the seen face
-        lat = np.array([-n[1], n[0]])
-        face = float(np.median(pts @ n))
-        lo, hi = np.percentile(pts @ lat, [25, 75])  # across the face's middle, not along its edges
+    if pts.shape[1] != 2 or len(pts) < 2 or b.contact_dv is None or len(b.contact_dv) != len(pts):
+        c, rad = object_disc(model, b, y)
+        a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+        return c + rad / np.cos(np.pi / 16) * np.stack([np.cos(a), np.sin(a)], axis=1)
+    ax = -b.push_normal(gmap, np.ones(len(b.pushed_cols)))  # the hand's direction when pushing "+"
+    lat = np.array([-ax[1], ax[0]])
+    sign = np.sign(b.contact_dv[:, 0])
+    along, across = pts @ ax, pts @ lat
+    lo_l, hi_l = np.percentile(across, [1, 99])
+    faces = {s: float(np.median(along[sign == s])) for s in (1.0, -1.0) if np.count_nonzero(sign == s)}
+    if len(faces) == 2:
+        lo_a, hi_a = faces[1.0], faces[-1.0]  # "+" pushes from the low side, "−" from the high side
+    else:
+        (s, face), = faces.items()
+        c_lo, c_hi = np.percentile(across[sign == s], [25, 75])  # the face's middle, not its edges
         free = _free_hand(model, b, y)
-        depth_of = face - free @ n
-        across = (free @ lat >= lo) & (free @ lat <= hi) & (depth_of > 0.01)
-        span = float(np.ptp(pts @ lat))
-        depth = float(np.percentile(depth_of[across], 5)) if np.count_nonzero(across) >= 5 else span
-        pts = np.vstack([pts, pts - depth * n])
-    if len(pts) >= 3:
-        try:
-            hull = ConvexHull(pts)
-            if hull.volume > 1e-4:  # (the area, in 2-D)
-                return pts[hull.vertices]
-        except (QhullError, ValueError):
-            pass
-    c, rad = object_disc(model, b, y)
-    a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-    return c + rad / np.cos(np.pi / 16) * np.stack([np.cos(a), np.sin(a)], axis=1)
+        behind = s * (free @ ax - face)  # how far into the object's side of the face
+        mid = (free @ lat >= c_lo) & (free @ lat <= c_hi) & (behind > 0.01)
+        depth = float(np.percentile(behind[mid], 5)) if np.count_nonzero(mid) >= 5 else float(hi_l - lo_l)
+        lo_a, hi_a = (face, face + depth) if s > 0 else (face - depth, face)
+    if hi_a < lo_a:
+        lo_a, hi_a = hi_a, lo_a
+    return np.array([lo_a * ax + lo_l * lat, hi_a * ax + lo_l * lat, hi_a * ax + hi_l * lat, lo_a * ax + hi_l * lat])
 
 
 def _free_hand(model, b, y: np.ndarray) -> np.ndarray:
@@ -107,10 +103,10 @@ def _halfplanes(poly: np.ndarray):
     return n, np.einsum("kd,kd->k", n, poly)
 
 
-def segment_hits(a, b, poly: np.ndarray, shrink: float = 0.005) -> bool:
-    """Does the segment a → b pass through the polygon's interior (shrunk by ``shrink``)?  Cyrus–Beck."""
+def segment_hits(a, b, poly: np.ndarray, grow: float = 0.0) -> bool:
+    """Does the segment a → b pass through the polygon's interior, its sides moved out by ``grow``?  Cyrus–Beck."""
     n, c = _halfplanes(poly)
-    c = c - shrink
+    c = c + grow
     a, d = np.asarray(a, float), np.asarray(b, float) - np.asarray(a, float)
     t0, t1 = 0.0, 1.0
     for ni, ci in zip(n, c):
@@ -159,8 +155,8 @@ def route(model, hand: np.ndarray, staging: np.ndarray, polys: list[np.ndarray],
     # the first leg: the hand leaves it the shortest way the graph finds
     around = [p for p in polys if not _inside(hand, p)]
 
-    def clear(a, b, first=False):
-        return not any(segment_hits(a, b, p) for p in (around if first else polys))
+    def clear(a, b, first=False):  # a path keeps at least 40 % of the margin from every polygon
+        return not any(segment_hits(a, b, p, 0.4 * margin) for p in (around if first else polys))
 
     if clear(hand, staging, first=True):
         return [staging]

@@ -146,6 +146,18 @@ class Controller:
         self._hand_prev = y[m.groups[0]].copy()
         return {**out, "stage": self.sub, "dtheta": [float(v) for v in dtheta], "done": False}
 
+    def _wrong_way(self, y, k: int, depth: int) -> bool:
+        """Did a group that started moving go against its planned push (the wrong face was touched)?"""
+        m = self.model
+        for j in range(k, depth):
+            v = self.plan.via_points[j] if j < len(self.plan.via_points) else None
+            if v is None or not any(v.get("direction", [])):
+                continue
+            moved = y[m.groups[self.chain[j + 1]]] - np.asarray(v["pushed_at_plan"], float)
+            if float(moved @ np.asarray(v["direction"], float)) < 0:
+                return True
+        return False
+
     def _depth(self, mode) -> int:
         """The deepest k such that the chain's groups 0..k all move in ``mode`` (−1: not even the hand)."""
         gs = set(self.model.mode_groups(mode))
@@ -167,7 +179,7 @@ class Controller:
         if self.sub in ("route", "touch"):
             # the planned transition happened — possibly straight into a deeper mode of the
             # chain (the object was already touching the next one): skip to that stage
-            if depth is not None and depth > k:
+            if depth is not None and depth > k and not self._wrong_way(y, k, depth):
                 for j in range(k, depth):
                     lower, nxt = chain[j], chain[j + 1]
                     self.anchors[lower] = (y[m.groups[lower]].copy(), y[m.groups[nxt]].copy())
@@ -175,7 +187,7 @@ class Controller:
                 self.sub = "target" if self.k == len(chain) - 1 else "route"
                 self.ways, self.best, self.since, self.unseen, self.touch_travel = None, np.inf, 0, 0, 0.0
                 return None
-            if outside:
+            if outside or (depth is not None and depth > k):  # touched the wrong group, or the wrong face
                 return self._recover(y, "an unplanned transition happened on the way")
             if self.sub == "touch" and self.touch_travel > TOUCH_TRAVEL:
                 return self._recover(y, "the planned transition did not happen", away=self._touch_n)

@@ -275,6 +275,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         p0 = np.median(cand, axis=0)
         info_reach = 0.0
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
+            "direction": np.sign(want).tolist(),
             "contacts": int(len(cand)), "end_outside_reach": info_reach}
     try:
         p = _project(model, b, p0, y_pushed, n_out)
