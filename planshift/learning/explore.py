@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.planning.approach import obstacles, route
+from planshift.planning.approach import obstacles, route, staging_point
 from planshift.errors import PlanshiftError
 from planshift.mapping.chain import ChainMotion
 
@@ -116,7 +116,7 @@ class Explorer:
         if len(p) == 2:  # try new contacts beside the known ones: heights become diverse
             p = p + self.rng.uniform(-LATERAL, LATERAL) * np.array([-n[1], n[0]])
         hand = y[m.groups[0]]
-        ways = route(m, hand, p + STAGING * n, obstacles(m, y))
+        ways = route(m, hand, staging_point(m, b, y, p, n, STAGING), obstacles(m, y))
         return {"tip": h, "stage": "pre", "point": p, "normal": n, "boundary": b, "sign": sign,
                 "deepest": deepest, "lost": 0, "stall": 0, "ways": ways, "best": np.inf, "since": 0}
 

@@ -140,7 +140,7 @@ def inside_object(model, y: np.ndarray, point, margin: float = 0.01) -> int | No
         b = model.boundary_between(0, h)
         if b is None or h not in model.maps or b.contact_x is None or len(b.contact_x) < 4:
             continue
-        poly = object_polygon(model, b, y)
+        poly = object_polygon(model, b, y, certain=True)
         e = np.roll(poly, -1, axis=0) - poly
         n = np.stack([e[:, 1], -e[:, 0]], axis=1) / (np.linalg.norm(e, axis=1, keepdims=True) + 1e-15)
         if float(np.max(n @ p - np.einsum("kd,kd->k", n, poly))) < -margin:  # CCW: n·x <= n·v inside

@@ -30,18 +30,23 @@ def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
     return c, float(np.max(np.linalg.norm(np.clip(pts, lo, hi) - c, axis=1)))
 
 
-def object_polygon(model, b, y: np.ndarray) -> np.ndarray:
+def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndarray:
     """Where the hand's centre cannot go without touching the object: a rectangle (4, 2), CCW.
 
     The observed contacts, moved to the object's present position, are hand centres
-    touching it.  Along the push axis (the direction the mapping moves the hand to push
-    the object forward) the rectangle runs between the two faces — each the median
-    contact of the pushes from that side — and across it over the contacts' spread (1st
-    to 99th percentile): the object grown by the hand, robust to the few mislabelled
-    steps noise leaves.  Where pushes were seen from one side only, the object's depth
-    behind that face is how far behind it the hand was seen moving freely (the nearest
-    5 % of the hand-alone observations across the face's middle, moved with the object;
-    its extent across the face if never) — the object is in between.
+    touching it: the object grown by the hand covers them.  The hand-alone observations
+    (the lower mode), moved with the object likewise, are hand centres that did *not*
+    touch it: the object ends before them.  In the frame of the push axis (the direction
+    the mapping moves the hand to push the object forward):
+
+    * along it, between the two faces — each the median contact of the pushes from that
+      side; where pushes were seen from one side only, the depth behind that face is how
+      far behind it the hand was seen moving freely (the nearest 5 % of the free
+      observations across the face's middle; the face's extent if never);
+    * across it, over the contacts' spread (1st to 99th percentile), and — unless
+      ``certain`` — out to where the hand was seen moving freely alongside the object's
+      middle (the nearest 5 % beyond the contacts): what is known free, not only what is
+      known occupied, so that a route around it does not graze an edge no push touched.
     """
     gmap = model.maps[b.pushed]
     pts = b.contacts_now(y[b.pushed_cols], gmap)
@@ -53,6 +58,8 @@ def object_polygon(model, b, y: np.ndarray) -> np.ndarray:
     lat = np.array([-ax[1], ax[0]])
     sign = np.sign(b.contact_dv[:, 0])
     along, across = pts @ ax, pts @ lat
+    free = _free_hand(model, b, y)
+    f_along, f_across = free @ ax, free @ lat
     lo_l, hi_l = np.percentile(across, [1, 99])
     faces = {s: float(np.median(along[sign == s])) for s in (1.0, -1.0) if np.count_nonzero(sign == s)}
     if len(faces) == 2:
@@ -60,13 +67,18 @@ def object_polygon(model, b, y: np.ndarray) -> np.ndarray:
     else:
         (s, face), = faces.items()
         c_lo, c_hi = np.percentile(across[sign == s], [25, 75])  # the face's middle, not its edges
-        free = _free_hand(model, b, y)
-        behind = s * (free @ ax - face)  # how far into the object's side of the face
-        mid = (free @ lat >= c_lo) & (free @ lat <= c_hi) & (behind > 0.01)
+        behind = s * (f_along - face)  # how far into the object's side of the face
+        mid = (f_across >= c_lo) & (f_across <= c_hi) & (behind > 0.01)
         depth = float(np.percentile(behind[mid], 5)) if np.count_nonzero(mid) >= 5 else float(hi_l - lo_l)
         lo_a, hi_a = (face, face + depth) if s > 0 else (face - depth, face)
     if hi_a < lo_a:
         lo_a, hi_a = hi_a, lo_a
+    if not certain:
+        q = 0.25 * (hi_a - lo_a)
+        mid = (f_along >= lo_a + q) & (f_along <= hi_a - q)
+        above, below = f_across[mid & (f_across > hi_l)], f_across[mid & (f_across < lo_l)]
+        hi_l = float(np.percentile(above, 5)) if len(above) >= 5 else hi_l
+        lo_l = float(np.percentile(below, 95)) if len(below) >= 5 else lo_l
     return np.array([lo_a * ax + lo_l * lat, hi_a * ax + lo_l * lat, hi_a * ax + hi_l * lat, lo_a * ax + hi_l * lat])
 
 
@@ -83,6 +95,21 @@ def _free_hand(model, b, y: np.ndarray) -> np.ndarray:
         cached = (gmap, base)
         setattr(b, key, cached)
     return cached[1] + gmap.dlower_global(y[b.pushed_cols])
+
+
+def staging_point(model, b, y: np.ndarray, point, normal, distance: float) -> np.ndarray:
+    """The point ``distance`` outside the object's polygon along the via point's outward normal.
+
+    The via point lies on the learned F = 0, which may sit a little inside the face the
+    contacts show; the staging point is measured from whichever is farther out.
+    """
+    point, normal = np.asarray(point, float), np.asarray(normal, float)
+    if b.pusher != 0 or len(point) != 2:
+        return point + distance * normal
+    n, c = _halfplanes(object_polygon(model, b, y))
+    # how far along the normal the point must move to leave every half-plane facing it
+    out = max([(ci - ni @ point) / (ni @ normal) for ni, ci in zip(n, c) if ni @ normal > 0.3], default=0.0)
+    return point + (max(out, 0.0) + distance) * normal
 
 
 def obstacles(model, y: np.ndarray) -> list[np.ndarray]:
@@ -155,10 +182,13 @@ def route(model, hand: np.ndarray, staging: np.ndarray, polys: list[np.ndarray],
     # the first leg: the hand leaves it the shortest way the graph finds
     around = [p for p in polys if not _inside(hand, p)]
 
-    def clear(a, b, first=False):  # a path keeps at least 40 % of the margin from every polygon
-        return not any(segment_hits(a, b, p, 0.4 * margin) for p in (around if first else polys))
+    def clear(a, b, first=False, last=False):
+        # a path keeps at least 40 % of the margin from every polygon — but the staging point
+        # lies just outside the object's face, so the last leg need only stay out of it
+        grow = -0.005 if last else 0.4 * margin
+        return not any(segment_hits(a, b, p, grow) for p in (around if first else polys))
 
-    if clear(hand, staging, first=True):
+    if clear(hand, staging, first=True, last=True):
         return [staging]
     corners = [w for p in polys for w in _grown(p, margin)]
     if corners:
@@ -176,7 +206,7 @@ def route(model, hand: np.ndarray, staging: np.ndarray, polys: list[np.ndarray],
             break
         done[i] = True
         for j in range(n):
-            if done[j] or not clear(nodes[i], nodes[j], first=i == 0):
+            if done[j] or not clear(nodes[i], nodes[j], first=i == 0, last=j == n - 1):
                 continue
             d = dist[i] + float(np.linalg.norm(nodes[j] - nodes[i]))
             if d < dist[j]:

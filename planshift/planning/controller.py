@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.planning.approach import obstacles, route
+from planshift.planning.approach import obstacles, route, staging_point
 from planshift.errors import UnreachableTargetError
 from planshift.mapping.chain import ChainMotion
 from planshift.planning.monitor import MotionMonitor, TargetFilter
@@ -256,7 +256,7 @@ class Controller:
         if self.sub == "route":
             if self.ways is None:
                 if tip == 0:
-                    self.ways = route(m, ytip, point + STAGING * n, obstacles(m, y))
+                    self.ways = route(m, ytip, staging_point(m, b, y, point, n, STAGING), obstacles(m, y))
                 else:
                     self.ways = [point + STAGING * n]
             d = self.ways[0] - ytip
