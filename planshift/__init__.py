@@ -36,6 +36,7 @@ _LAZY = {
     "PRESETS": "planshift.world.scene",
     "load_scene": "planshift.world.scene",
     "parse_scene": "planshift.world.scene",
+    "random_scene": "planshift.world.family",
     "World": "planshift.world.simulator",
     "Observation": "planshift.world.simulator",
     "babble": "planshift.world.babble",

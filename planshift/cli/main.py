@@ -96,6 +96,15 @@ def _cmd_scene_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_scene_random(args: argparse.Namespace) -> int:
+    from planshift.world.family import random_scene
+
+    if args.seed < 0:
+        raise PlanshiftError("--seed must be a non-negative integer")
+    emit(random_scene(args.seed).model_dump())
+    return 0
+
+
 # -- babble ---------------------------------------------------------------------------
 def _cmd_babble(args: argparse.Namespace) -> int:
     from planshift.world.babble import babble
@@ -118,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     show = scene_sub.add_parser("show", help="print a validated scene as JSON")
     show.add_argument("spec", help="preset name (paper) or a scene JSON file")
     show.set_defaults(func=_cmd_scene_show)
+    rnd = scene_sub.add_parser("random", help="print a random well-formed scene of the family (issue 12) as JSON")
+    rnd.add_argument("--seed", type=int, default=0, help="which scene of the family (a non-negative integer)")
+    rnd.set_defaults(func=_cmd_scene_random)
 
     b = sub.add_parser("babble", help="babble in the world and print a JSON summary")
     add_world_options(b)
