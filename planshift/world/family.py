@@ -1,8 +1,12 @@
 """A family of random scenes beyond the paper's (issue 12), every one well formed.
 
-``random_scene(seed)`` draws an arm of 2–4 joints, 1–3 boxes or discs on one
-rail, the observation noise (0, 0.001, 0.002 or 0.003) and a random order of
-the observation, all from ``numpy.random.default_rng(seed)``.  The drawing is
+``random_scene(seed)`` makes an arm of 2–4 joints and 1–3 boxes or discs on one
+rail — the number of joints is ``2 + seed % 3`` and of objects ``1 + (seed // 3) % 3``,
+so that any 9 consecutive seeds hold every combination — and draws everything
+else from ``numpy.random.default_rng(seed)``: link lengths, base, joint limits,
+shapes, sizes, gaps, fixed or ranged initial positions, rail limits, initial
+postures, the observation noise (0, 0.001, 0.002 or 0.003) and a random order of
+the observation.  The drawing is
 derived from the geometry the true arm gives, never from the paper scene's
 numbers: the arm is drawn first, its workspace computed
 (:class:`~planshift.world.workspace.Workspace`), and the objects are placed on
@@ -38,7 +42,7 @@ from planshift.world.scene import Scene, parse_scene
 from planshift.world.workspace import Workspace
 
 NOISE_LEVELS = (0.0, 0.001, 0.002, 0.003)
-MIN_TRAVEL = 0.1          # the pushes a scene promises move the object at least this far
+MIN_TRAVEL = 0.15         # the pushes a scene promises move the object at least this far
 POSTURE_CLEARANCE = 0.02  # hand surface to object surface at every initial posture
 MAX_ATTEMPTS = 400
 PLACEMENTS_PER_ARM = 8    # object placements tried on one arm before drawing another
@@ -64,9 +68,11 @@ def random_scene(seed: int) -> Scene:
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise InvalidInputError("the scene seed must be a non-negative integer")
     rng = np.random.default_rng(seed)
-    # the slices the bench reports on are drawn first, so that redrawing cannot bias them
-    n = int(rng.integers(2, 5))
-    m = int(rng.integers(1, 4))
+    # The counts the bench slices by cycle with the seed (any 9 consecutive seeds hold every
+    # pair of joints and objects); the tool property is drawn first.  Redrawing a scene that
+    # misses a promise therefore cannot bias the slices toward the easy ones.
+    n = 2 + seed % 3
+    m = 1 + (seed // 3) % 3
     tool = m >= 2 and bool(rng.random() < 0.5)
     for _ in range(MAX_ATTEMPTS // PLACEMENTS_PER_ARM):
         arm = _arm(rng, n)
@@ -165,13 +171,13 @@ def _draw(rng, seed: int, arm: dict, ws: Workspace, m: int, tool: bool) -> dict 
             "observation": {"permutation": [int(i) for i in rng.permutation(2 + m)],
                             "noise_sigma": float(rng.choice(NOISE_LEVELS))},
             "episode_length": 100, "max_joint_step": 0.05}
-    scene = parse_scene(data)
-    postures = _postures(rng, scene, ws)
+    if not _promises(parse_scene(data), tool, ws):
+        return None
+    postures = _postures(rng, parse_scene(data), ws)
     if len(postures) < 2:
         return None
     data["arm"]["initial_postures"] = postures
-    scene = parse_scene(data)
-    return data if _promises(scene, tool, ws) else None
+    return data
 
 
 def _untouchable_shift(rng, arm, ws, objects) -> float | None:
@@ -203,14 +209,13 @@ def _postures(rng, scene: Scene, ws: Workspace) -> list[list[float]]:
     out = []
     for s, t in wanted:
         goal = f.world(s, t)
-        best = None
-        for _ in range(8):
+        for _ in range(8):  # random restarts: the damped least squares can stall at a joint limit
             th, res = inverse(scene, goal, rng.uniform(lims[:, 0], lims[:, 1]))
-            if res < 1e-4 and (best is None or res < best[1]):
-                best = (th, res)
-        if best is None:
+            if res < 1e-4:
+                break
+        else:
             continue
-        th = _r(best[0])
+        th = _r(th)
         th = [float(np.clip(a, lo_, hi_)) for a, (lo_, hi_) in zip(th, lims)]
         if posture_clearance(scene, th) >= POSTURE_CLEARANCE:
             out.append(th)
