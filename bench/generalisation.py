@@ -103,14 +103,15 @@ def draw_targets(scene, oracle, n_feasible: int, seed: int) -> list[dict]:
             w = np.array([rooms[s] for s in sides])
             side = sides[int(rng.choice(len(sides), p=w / w.sum()))]
             room = rooms[side]
-            f = rng.uniform(third / n_feasible, (third + 1) / n_feasible)
-            value = q0[k] + side * (MIN_MOVE + f * (room - MIN_MOVE))
+            full = room + MARGIN  # how far the oracle says it can go this way
+            dist = float(np.clip(rng.uniform(third / n_feasible, (third + 1) / n_feasible) * full, MIN_MOVE, room))
+            value = q0[k] + side * dist
             direct, _ = oracle.push(k, side, q0)
             needs_tool = bool(side * (value - direct[k]) > 0)
             verdict = oracle.object_target(k, value, q0)
             assert verdict.feasible, verdict
             out.append({"group": obj.name, "kind": "feasible", "episode": ep, "true_target": {str(2 + k): _r(value)},
-                        "fraction": _r(abs(value - q0[k]) / (room + MARGIN)), "needs_tool": needs_tool,
+                        "fraction": _r(dist / full), "needs_tool": needs_tool,
                         "oracle": f"interval [{iv.lo:.3f}, {iv.hi:.3f}]"})
         ep, y0 = start()
         rail_lo, rail_hi = obj.rail.limits
