@@ -21,8 +21,11 @@ class Kinematics(KinematicMap):
     """θ → hand, with ``dtheta(theta, dhand)``: the joint step realising a hand step (III.11 to U)."""
 
     def dtheta(self, theta, dhand, max_step: float | None = None) -> np.ndarray:
-        # bounding the step here keeps its direction; the world would clip each joint apart
-        return self.inverse_step(theta, dhand, max_step=max_step)
+        # bounding the step here keeps its direction; the world would clip each joint apart.
+        # Within the joint range seen in training: a joint at its limit is held there and the
+        # others realise the step (a redundant arm still can), where the unbounded step would
+        # be clipped by the world into a motion in another direction
+        return self.inverse_step(theta, dhand, max_step=max_step, bounds="data")
 
 
 class GroupMap(PushMap):

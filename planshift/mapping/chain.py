@@ -68,6 +68,8 @@ class ChainMotion:
                 if b is None or nxt in allow_touch:
                     continue
                 x = b.x_of(y)
+                if not b.supported(x):  # far from every observed contact F extrapolates: it would
+                    continue            # steer the step by a boundary that is not there
                 n_lo = len(b.pusher_cols)
                 sel = np.vstack([np.eye(n_lo), np.zeros((len(x) - n_lo, n_lo))])
                 checks.append((BoundaryCheck(b.F, b.gradF, n_lo, +1, b.f_range, "lower"), x, sel))
@@ -94,9 +96,13 @@ class ChainMotion:
                     chk = BoundaryCheck(b.F, b.gradF, n_lo, -1, b.f_range, "lower")
                     corrected, ok = keep_mode(x, d_low, [(chk, x + shift, sel)], self.cfg)
                     # a correction that turns the push around can never keep a push contact
-                    # (F's gradient is wrong there): keep the wished step instead
+                    # (F's gradient is wrong there): keep the wished step instead.  Nor may it
+                    # push further than wished — the object would follow and overshoot: of the
+                    # correction along the push only the part that does not add to it is kept
+                    u = d_low / (np.linalg.norm(d_low) + 1e-12)
                     if float(corrected @ d_low) > 0:
-                        d_low = corrected
+                        along = min(float(corrected @ u), float(d_low @ u))
+                        d_low = corrected - (float(corrected @ u) - along) * u
                     kept &= ok
             dy[lower] = d_low
         dtheta = L.kin.dtheta(theta, dy[chain[0]], max_step=L.scene.max_joint_step)

@@ -101,15 +101,21 @@ def staging_point(model, b, y: np.ndarray, point, normal, distance: float) -> np
     """The point ``distance`` outside the object's polygon along the via point's outward normal.
 
     The via point lies on the learned F = 0, which may sit a little inside the face the
-    contacts show; the staging point is measured from whichever is farther out.
+    contacts show; the staging point is measured from whichever is farther out, and comes
+    closer (down to a tenth) where the full distance is out of the hand's reach.
     """
+    from planshift.learning.reach_chain import HAND_TOL, hand_reach
+
     point, normal = np.asarray(point, float), np.asarray(normal, float)
     if b.pusher != 0 or len(point) != 2:
         return point + distance * normal
     n, c = _halfplanes(object_polygon(model, b, y))
     # how far along the normal the point must move to leave every half-plane facing it
-    out = max([(ci - ni @ point) / (ni @ normal) for ni, ci in zip(n, c) if ni @ normal > 0.3], default=0.0)
-    return point + (max(out, 0.0) + distance) * normal
+    out = max(max([(ci - ni @ point) / (ni @ normal) for ni, ci in zip(n, c) if ni @ normal > 0.3], default=0.0), 0.0)
+    # near the edge of the hand's reach the full distance may be out of it: come in closer
+    tries = [point + (out + f * distance) * normal for f in (1.0, 0.5, 0.25, 0.1)]
+    ok = hand_reach(model).solve_many(np.array(tries))[1] <= HAND_TOL
+    return tries[int(np.argmax(ok))] if ok.any() else tries[-1]
 
 
 def obstacles(model, y: np.ndarray) -> list[np.ndarray]:

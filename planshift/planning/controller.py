@@ -261,7 +261,9 @@ class Controller:
                     self.ways = [point + STAGING * n]
             d = self.ways[0] - ytip
             dist = float(np.linalg.norm(d))
-            if dist < (0.01 if tip == 0 else 0.003):
+            # an object cannot be pulled back: one that passed its staging point is there
+            passed = tip != 0 and len(self.ways) == 1 and float(d @ n) >= 0
+            if dist < (0.01 if tip == 0 else 0.003) or passed:
                 self.ways = self.ways[1:]
                 self.best, self.since = np.inf, 0
                 if not self.ways:
