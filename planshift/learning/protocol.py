@@ -4,7 +4,10 @@
 2. fit θ → hand and the group mappings, the SVM of every boundary found, and its curves;
 3. explore mode 2 (default 200 steps) with mode keeping — where the disc is usually first moved;
 4. refit mappings and boundaries (boundary 2–3 is a point);
-5. explore modes 2 and 3 (default 200 steps), then fill the reach database.
+5. explore modes 2 and 3 (default 200 steps), then fill the reach database;
+6. (ours) planned pushes past every group's observed reach, both ways (default up to 100
+   steps each, :mod:`planshift.learning.frontier`): data to the frontier, a further object
+   found, and where pushes stop; then refit and fill the reach database again.
 
 Mode discovery runs online through every phase, so a group first moved in
 any phase is taken in then.  ``progress(stage, fraction)`` reports progress.
@@ -20,6 +23,7 @@ import numpy as np
 from planshift.world.babble import babble
 from planshift.errors import InvalidInputError, PlanshiftError
 from planshift.learning.explore import Explorer
+from planshift.learning.frontier import FrontierExplorer
 from planshift.boundary.learned import Boundary
 from planshift.mapping.adapters import GroupMap, Kinematics
 from planshift.learning.model import Model, Settings
@@ -41,6 +45,7 @@ class Budget:
     babble_steps: int = 3000
     explore2_steps: int = 200
     explore3_steps: int = 200
+    frontier_steps: int = 100   # per object group and direction (ours, step 6)
 
     @classmethod
     def parse(cls, b: "Budget | dict | None") -> "Budget":
@@ -79,7 +84,7 @@ def learn(scene: "Scene | dict | str" = "paper", *, seed: int = 0, budget=None,
     budget = Budget.parse(budget)
     settings = settings or Settings()
     report = progress or (lambda stage, fraction: None)
-    total = budget.babble_steps + budget.explore2_steps + budget.explore3_steps
+    total = budget.babble_steps + budget.explore2_steps + budget.explore3_steps + budget.frontier_steps
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -122,11 +127,23 @@ def learn(scene: "Scene | dict | str" = "paper", *, seed: int = 0, budget=None,
     model.reach = _reach(model)
     timings["explore3_s"] = time.perf_counter() - t0
 
+    # 6. (ours) planned pushes to the frontier of every group's reach, and where pushes stop
+    t0 = time.perf_counter()
+    frontier = {"pushes": 0, "reached": 0, "stops": 0}
+    if budget.frontier_steps > 0:
+        report("frontier", (total - budget.frontier_steps) / total)
+        fx = FrontierExplorer(world, model, disc, rng)
+        frontier = fx.run(budget.frontier_steps)
+        model = _fit(scene, seed, settings, disc, model, refit_boundaries="new")
+        model.reach = _reach(model)
+        model.reach.add_stops(fx.stops)
+    timings["frontier_s"] = time.perf_counter() - t0
+
     timings["total_s"] = time.perf_counter() - t_start
     model.timings = {k: round(v, 3) for k, v in timings.items()}
-    model.stats = {"mode_keeping": {"explore2": keep2, "explore3": keep3},
+    model.stats = {"mode_keeping": {"explore2": keep2, "explore3": keep3}, "frontier": frontier,
                    "steps": {"babble": budget.babble_steps, "explore2": budget.explore2_steps,
-                             "explore3": budget.explore3_steps}}
+                             "explore3": budget.explore3_steps, "frontier": budget.frontier_steps}}
     report("done", 1.0)
     return model
 
@@ -153,6 +170,11 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
     if refit_boundaries:
         for (lo, up), bd in disc.B_.items():
             if bd.n_upper < 5 or bd.n_lower < 5 or bd.pushed not in maps:
+                continue
+            # the boundary of the chain: pusher at the tip → pushed at the tip.  Other pairs of
+            # neighbouring modes (e.g. {hand, disc} → {hand, box, disc}, the box joining a
+            # push it is not part of) would overwrite it with the wrong data
+            if lo != disc.tip_mode(bd.pusher) or up != disc.tip_mode(bd.pushed):
                 continue
             if refit_boundaries == "new" and (bd.pusher, bd.pushed) in boundaries:
                 continue  # step 5 only adds boundaries first seen there (e.g. box–disc)

@@ -9,6 +9,8 @@
 * D_τ(g) (III.29): observations of the tip group while in the last mode of τ,
   each new one kept only if farther than R_r from every kept one.
 * R_τ(g) (III.30): the union of the R_r-balls around D_τ(g).
+* stops (ours, :mod:`planshift.learning.frontier`): where a group was seen stopped while
+  pushed one way with the arm blocked — the end of its travel that way.
 
 The database is plain arrays and strings, so a model file stores it without
 pickle.
@@ -71,6 +73,21 @@ class ReachDatabase:
     transitions: set[Tau] = field(default_factory=set)
     cells: dict[str, np.ndarray] = field(default_factory=dict)
     cell_group: dict[str, int] = field(default_factory=dict)
+    stops: dict[str, float] = field(default_factory=dict)  # "group:+1" / "group:-1" -> value
+
+    def add_stops(self, stops) -> None:
+        """Record (group, direction, value) stops; several for one group and direction give their median."""
+        by: dict[str, list[float]] = {}
+        for g, sign, v in stops:
+            if not np.isfinite(v):
+                raise InvalidInputError("a stop must be finite")
+            by.setdefault(f"{int(g)}:{'+1' if sign > 0 else '-1'}", []).append(float(v))
+        for k, vs in by.items():
+            self.stops[k] = float(np.median(vs))
+
+    def stop(self, group: int, sign: float) -> float | None:
+        """Where group ``group`` was seen stopped pushed in direction ``sign`` (None: never)."""
+        return self.stops.get(f"{int(group)}:{'+1' if sign > 0 else '-1'}")
 
     def add_sequence(self, tau: Tau, sizes: dict[int, int]) -> None:
         """III.26: remember τ if each transition increases the number of moving variables."""
@@ -129,7 +146,7 @@ class ReachDatabase:
     def to_arrays(self) -> tuple[dict, dict[str, np.ndarray]]:
         meta = {"radius": {str(k): v for k, v in self.radius.items()},
                 "transitions": sorted(list(t) for t in self.transitions),
-                "cells": sorted(self.cells), "cell_group": self.cell_group}
+                "cells": sorted(self.cells), "cell_group": self.cell_group, "stops": dict(self.stops)}
         arrays = {f"cell{i}": self.cells[k] for i, k in enumerate(sorted(self.cells))}
         return meta, arrays
 
@@ -140,6 +157,7 @@ class ReachDatabase:
         for i, k in enumerate(meta["cells"]):
             db.cells[k] = np.asarray(arrays[f"cell{i}"], float)
             db.cell_group[k] = int(meta["cell_group"][k])
+        db.stops = {str(k): float(v) for k, v in meta.get("stops", {}).items()}
         return db
 
 

@@ -148,7 +148,12 @@ def plan(model, *, observation, joints, target) -> Plan:
                     "reaches over the observed joint range")
     t1 = time.perf_counter()
     g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
+    _check_stop(model, group, y[model.groups[group]], goal)
     via, predicted = _via_points(model, y, chain, g, goal)
+    for v in via:  # an object that pushes must not have to go past where it was seen stopped
+        if v["boundary"][0] != 0:
+            p = v["boundary"][0]
+            _check_stop(model, p, y[model.groups[p]], np.asarray(v["pusher_end"]), pushing=group)
     if best is None and len(chain) > 1:
         # outside the observed R: reachable when the hand can follow the whole chain in
         # contact (DESIGN 12) — the via point of the first link was chosen for that
@@ -167,6 +172,26 @@ def plan(model, *, observation, joints, target) -> Plan:
                 mode_sequence=[model.mode_groups(m) for m in tau], via_points=via, predicted=predicted,
                 reach_relaxed=off > 0, reach_distance=None if dist is None else round(dist, 5), reach_extrapolated=best is None,
                 timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
+
+
+#: a target this far past where a group was seen stopped is refused
+STOP_TOL = 0.02
+
+
+def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing: int | None = None) -> None:
+    """Refuse when reaching ``goal`` takes 1-D ``group`` past where it was seen stopped pushed that way."""
+    stops = getattr(model.reach, "stops", None)
+    if not stops or len(goal) != 1:
+        return
+    sign = 1.0 if float(goal[0] - now[0]) > 0 else -1.0
+    stop = model.reach.stop(group, sign)
+    if stop is not None and sign * (float(goal[0]) - stop) > STOP_TOL:
+        if pushing is None:
+            msg = f"target {_fmt(goal)} for group {group} lies past {stop:.3g}"
+        else:
+            msg = f"moving group {pushing} there needs group {group} at {_fmt(goal)}, past {stop:.3g}"
+        raise UnreachableTargetError(f"{msg}, where group {group} was seen stopped when pushed that way "
+                                     "(the end of its travel)")
 
 
 def _links_observed(model, chain) -> bool:
@@ -208,6 +233,7 @@ def _via_points(model, y, chain, g, goal):
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
         point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
+        info["pusher_end"] = (point + model.maps[pushed].dlower_global(total)).tolist()
         points[k] = (point, info)
         nxt_goal = point
         # the pusher travels to its via point, then along with everything it pushes (III.11)

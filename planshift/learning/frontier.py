@@ -1,0 +1,127 @@
+"""Exploration aimed at the frontier of each group's reach, and where pushes stop (ours; issue 12).
+
+Steps 3 and 5 of the protocol (IV) push where their random motion takes them, so a
+group's observed reach ends where the data happened to stop, and a third object may
+never be moved at all.  After step 5, for every object group g (in chain order) and both
+directions, this phase *plans* a push of g past the farthest value it was seen at — by the
+planner's reach through the chain (DESIGN 12: as far as the hand can follow) — and runs it
+with the closed-loop controller, which pushes whatever lies in the way along.  Every step
+goes to the online mode discovery, so a further object moved here is found here, and the
+data (contacts, mappings, R_τ(g)) then reach the frontier.
+
+A push can stop before the arm's reach does: the object is at its rail's end, or pushes the
+next one against its end.  The hand is then blocked — it does not follow the commanded step
+along the push, judged through the learned kinematics of the joint angles (proprioception is
+exact, unlike y) — and the value where group g stopped pushed that way is recorded (:attr:`ReachDatabase.stops`) as evidence for the
+planner: a target past it is infeasible, not unexplored.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from planshift.errors import PlanshiftError, UnreachableTargetError
+
+AHEAD = (0.3, 0.15, 0.06)  # how far past the observed extreme a frontier push aims (tried in turn)
+BLOCKED_STEPS = 3          # consecutive blocked steps that make a stop
+
+
+def observed_extreme(model, g: int, sign: float) -> float | None:
+    """The farthest value group g (1-D) was seen at in direction ``sign`` while it moved."""
+    vals = []
+    for mode, groups in enumerate(model.discovery.mode_groups_):
+        if g in groups:
+            y = model.discovery.mode_data(mode)["y"]
+            if len(y):
+                vals.append(y[:, model.groups[g][0]])
+    if not vals:
+        return None
+    v = np.concatenate(vals)
+    return float(np.max(v) if sign > 0 else np.min(v))
+
+
+class FrontierExplorer:
+    """Planned pushes past each group's observed reach; records where pushes stop.
+
+    Parameters
+    ----------
+    world, model, discovery, rng : as for :class:`planshift.learning.explore.Explorer`.
+    """
+
+    def __init__(self, world, model, discovery, rng: np.random.Generator) -> None:
+        self.world, self.model, self.disc, self.rng = world, model, discovery, rng
+        self.stops: list[tuple[int, float, float]] = []  # (group, direction, value)
+        self.log: list[dict] = []  # one entry per push tried (for people, not the model)
+
+    def run(self, steps_per_push: int) -> dict:
+        """One push per object group and direction, each from a reset; returns statistics."""
+        from planshift.planning.controller import Controller
+        from planshift.planning.planner import plan
+
+        m = self.model
+        pushes = reached = 0
+        groups = [g for g in range(1, len(m.groups)) if len(m.groups[g]) == 1 and m.tip_mode(g) is not None]
+        for g in groups:
+            for sign in (1.0, -1.0):
+                obs = self._reset()
+                extreme = observed_extreme(m, g, sign)
+                if extreme is None:
+                    continue
+                p = None
+                for ahead in AHEAD:
+                    target = {m.groups[g][0]: extreme + sign * ahead}
+                    try:
+                        p = plan(m, observation=obs.y, joints=obs.theta, target=target)
+                        break
+                    except (UnreachableTargetError, PlanshiftError):
+                        continue
+                if p is None:
+                    self.log.append({"group": g, "sign": sign, "extreme": extreme, "planned": False})
+                    continue
+                pushes += 1
+                ctl = Controller(m, p, max_steps=steps_per_push)
+                blocked, done = 0, False
+                for _ in range(steps_per_push):
+                    r = ctl.step(obs.y, obs.theta)
+                    if r["done"]:
+                        done = bool(r.get("success"))
+                        break
+                    prev = obs
+                    obs = self.world.step(r["dtheta"])
+                    self.disc.observe(obs.y, theta=obs.theta)
+                    blocked = blocked + 1 if self._blocked(ctl, prev, obs, r["dtheta"]) else 0
+                    if blocked == BLOCKED_STEPS:  # the end of g's travel this way: nothing more to see
+                        self.stops.append((g, sign, float(ctl._filter.x[0])))
+                        break
+                reached += int(done)
+                self.log.append({"group": g, "sign": sign, "extreme": extreme, "target": list(target.values())[0],
+                                 "reached": done, "steps": ctl.steps, "end": float(ctl._filter.x[0]),
+                                 "reason": None if done else r.get("reason"), "stop": blocked >= BLOCKED_STEPS})
+        return {"pushes": pushes, "reached": reached, "stops": len(self.stops)}
+
+    def _reset(self):
+        s = self.world.scene
+        lo = np.array([lim[0] for lim in s.arm.joint_limits])
+        hi = np.array([lim[1] for lim in s.arm.joint_limits])
+        p = np.array(s.arm.initial_postures[self.rng.integers(len(s.arm.initial_postures))], float)
+        p = np.clip(p + self.rng.normal(0.0, 0.1, p.shape), lo, hi)
+        qs = [o.initial if isinstance(o.initial, float) else float(self.rng.uniform(*o.initial)) for o in s.objects]
+        obs = self.world.reset(options={"posture": p, "objects": qs})
+        self.disc.observe(obs.y, theta=obs.theta, new_episode=True)
+        return obs
+
+    def _blocked(self, ctl, prev, obs, dtheta) -> bool:
+        """Pushing the planned group (or pressing into its face), the hand did not follow a real command.
+
+        Judged in the hand's space through the learned kinematics of the exact joint angles: a
+        redundant arm keeps moving its joints in the null space when the hand is blocked.
+        """
+        m = self.model
+        last = len(ctl.chain) - 1
+        if last < 1 or not ((ctl.sub == "target" and ctl.k == last) or (ctl.sub == "touch" and ctl.k == last - 1)):
+            return False
+        cmd = m.kin.predict(prev.theta + np.asarray(dtheta, float)) - m.kin.predict(prev.theta)
+        size = float(np.linalg.norm(cmd))
+        if size < 0.25 * m.settings.object_step:
+            return False
+        done = m.kin.predict(obs.theta) - m.kin.predict(prev.theta)
+        return float(done @ cmd) / size < 0.25 * size
