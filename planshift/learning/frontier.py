@@ -23,6 +23,38 @@ from planshift.errors import PlanshiftError, UnreachableTargetError
 
 AHEAD = (0.3, 0.15, 0.06)  # how far past the observed extreme a frontier push aims (tried in turn)
 BLOCKED_STEPS = 3          # consecutive blocked steps that make a stop
+SPEED = 1.6                # controller steps × this: as fast as steps 3 and 5 explore
+
+
+def sweep_joints(world, discovery, rng: np.random.Generator, *, max_steps: int = 60) -> int:
+    """Drive each joint to each end of its range, one at a time, from a reset posture.
+
+    Babbling's correlated noise covers the joint range only in part (an elbow never
+    straightened, say), and the hand's reach comes from the joint range seen
+    (:mod:`planshift.learning.reach_chain`).  A joint has reached its end when it stops
+    following a full step (proprioception is exact).  Every step goes to the mode
+    discovery, which fits the kinematics on them too.  Returns the steps taken.
+    """
+    s = world.scene
+    lo = np.array([lim[0] for lim in s.arm.joint_limits])
+    hi = np.array([lim[1] for lim in s.arm.joint_limits])
+    steps = 0
+    for j in range(s.arm.n_joints):
+        for sign in (1.0, -1.0):
+            p = np.array(s.arm.initial_postures[rng.integers(len(s.arm.initial_postures))], float)
+            qs = [o.initial if isinstance(o.initial, float) else float(rng.uniform(*o.initial)) for o in s.objects]
+            obs = world.reset(options={"posture": np.clip(p, lo, hi), "objects": qs})
+            discovery.observe(obs.y, theta=obs.theta, new_episode=True)
+            u = np.zeros(s.arm.n_joints)
+            u[j] = sign * s.max_joint_step
+            for _ in range(max_steps):
+                prev = obs.theta[j]
+                obs = world.step(u)
+                discovery.observe(obs.y, theta=obs.theta)
+                steps += 1
+                if abs(obs.theta[j] - prev) < 0.1 * s.max_joint_step:
+                    break
+    return steps
 
 
 def observed_extreme(model, g: int, sign: float) -> float | None:
@@ -78,7 +110,7 @@ class FrontierExplorer:
                     self.log.append({"group": g, "sign": sign, "extreme": extreme, "planned": False})
                     continue
                 pushes += 1
-                ctl = Controller(m, p, max_steps=steps_per_push)
+                ctl = Controller(m, p, max_steps=steps_per_push, speed=SPEED)
                 blocked, done = 0, False
                 for _ in range(steps_per_push):
                     r = ctl.step(obs.y, obs.theta)

@@ -1,11 +1,13 @@
 """The learning protocol of paper Section IV, as one call.
 
-1. babble (default 3000 steps) and discover groups and modes from the log;
+1. babble (default 3000 steps) and discover groups and modes from the log; then (ours)
+   drive each joint to both ends of its range, since the hand's reach is the kinematics
+   over the joint range seen;
 2. fit θ → hand and the group mappings, the SVM of every boundary found, and its curves;
 3. explore mode 2 (default 200 steps) with mode keeping — where the disc is usually first moved;
 4. refit mappings and boundaries (boundary 2–3 is a point);
 5. explore modes 2 and 3 (default 200 steps), then fill the reach database;
-6. (ours) planned pushes past every group's observed reach, both ways (default up to 100
+6. (ours) planned pushes past every group's observed reach, both ways (default up to 150
    steps each, :mod:`planshift.learning.frontier`): data to the frontier, a further object
    found, and where pushes stop; then refit and fill the reach database again.
 
@@ -23,7 +25,7 @@ import numpy as np
 from planshift.world.babble import babble
 from planshift.errors import InvalidInputError, PlanshiftError
 from planshift.learning.explore import Explorer
-from planshift.learning.frontier import FrontierExplorer
+from planshift.learning.frontier import FrontierExplorer, sweep_joints
 from planshift.boundary.learned import Boundary
 from planshift.mapping.adapters import GroupMap, Kinematics
 from planshift.learning.model import Model, Settings
@@ -45,7 +47,7 @@ class Budget:
     babble_steps: int = 3000
     explore2_steps: int = 200
     explore3_steps: int = 200
-    frontier_steps: int = 100   # per object group and direction (ours, step 6)
+    frontier_steps: int = 150   # per object group and direction (ours, step 6)
 
     @classmethod
     def parse(cls, b: "Budget | dict | None") -> "Budget":
@@ -95,6 +97,7 @@ def learn(scene: "Scene | dict | str" = "paper", *, seed: int = 0, budget=None,
     report("babble", 0.0)
     log = babble(scene, budget.babble_steps, int(rng.integers(2**31)), world=world)
     disc = ModeDiscovery().fit(log)
+    sweep_joints(world, disc, rng)  # (ours) every joint to both ends of its range
     timings["babble_s"] = time.perf_counter() - t0
     if not disc.groups_:
         raise PlanshiftError("babbling found no moving variable: nothing to learn")

@@ -45,12 +45,15 @@ class Controller:
     tol : success when every target variable's estimate is within ``tol``.
     max_steps : give-up bound on control steps.
     max_replans : an optional fixed bound on re-plans (None: recoveries end when futile).
+    speed : factor on the steps β of the model's settings (learning's frontier pushes go faster).
     """
 
     def __init__(self, model, plan: Plan, *, tol: float = 0.004, max_steps: int = 600,
-                 max_replans: int | None = None) -> None:
+                 max_replans: int | None = None, speed: float = 1.0) -> None:
         self.model, self.plan = model, plan
         self.tol, self.max_steps, self.max_replans = tol, max_steps, max_replans
+        st = model.settings
+        self.hand_step, self.object_step = speed * st.hand_step, speed * st.object_step
         self.motion = ChainMotion(model)
         self.monitor = MotionMonitor(model)
         self.steps = 0
@@ -199,7 +202,7 @@ class Controller:
                 self.unseen = 0
             else:
                 self.unseen += 1
-                if self.unseen >= self.monitor.patience(m.settings.object_step):
+                if self.unseen >= self.monitor.patience(self.object_step):
                     n = self.plan.via_points[0]["normal"] if self.plan.via_points else None
                     return self._recover(y, "the planned mode was lost", away=n)
         # progress watchdog
@@ -224,11 +227,11 @@ class Controller:
         chain, k = self.chain, self.k
         tip = chain[k]
         ytip = y[m.groups[tip]]
-        beta = st.hand_step if tip == 0 else st.object_step
+        beta = self.hand_step if tip == 0 else self.object_step
         if self.sub == "backoff":
             d = self.ways[0] - y[m.groups[0]]
             dist = float(np.linalg.norm(d))
-            return self.motion.step(y, theta, 0, d / max(dist, 1e-12) * min(st.hand_step, dist), keep=False).dtheta
+            return self.motion.step(y, theta, 0, d / max(dist, 1e-12) * min(self.hand_step, dist), keep=False).dtheta
         if self.sub == "target":
             if tip == self.plan.group:
                 ytip = self._filter.x.copy()  # the estimate, not the noisy reading
