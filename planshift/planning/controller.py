@@ -78,17 +78,17 @@ class Controller:
 
     def _recover(self, y, why: str, away=None) -> dict | None:
         """Back off (the hand moves ``away``, or back the way it came), then re-plan — or give up."""
-        self.replans += 1
         err = self.error()
         if err < self._best_error - 0.002:
             self._best_error, self._futile = err, 0
         else:
             self._futile += 1
-        if self.max_replans is not None and self.replans > self.max_replans:
+        if self.max_replans is not None and self.replans >= self.max_replans:  # counts the re-plans made
             return {"done": True, "success": False, "reason": f"gave up after {self.max_replans} re-plans ({why})"}
         if self._futile > MAX_FUTILE:
             return {"done": True, "success": False,
-                    "reason": f"gave up: {self._futile} recoveries in a row brought the target no closer ({why})"}
+                    "reason": f"gave up: the target came no closer over the last {MAX_FUTILE} recoveries ({why})"}
+        self.replans += 1
         hand = y[self.model.groups[0]]
         if away is None and self._hand_prev is not None:
             away = self._hand_prev - hand
@@ -143,6 +143,7 @@ class Controller:
             return {**out, "dtheta": [0.0] * len(theta), "done": True, "success": False,
                     "reason": f"target not reached within {self.max_steps} steps"}
         verdict = self._advance(y, theta, mode)
+        out["replans"] = self.replans  # a re-plan may have happened just now
         if verdict is not None:
             return {**out, "dtheta": [0.0] * len(theta), **verdict}
         dtheta = self._act(y, theta)

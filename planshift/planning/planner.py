@@ -269,7 +269,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     signs = np.sign(b.contact_dv)
     match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
     if not np.any(match):
-        raise UnreachableTargetError(f"no push of group {b.pushed} in the needed direction was ever observed: "
+        raise UnreachableTargetError(f"no push in the needed direction was ever observed for group {b.pushed}: "
                                      "learn with a larger budget", kind="unexplored")
     n_out = b.push_normal(gmap, np.sign(want) if np.any(want) else signs[match][0])
     u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
