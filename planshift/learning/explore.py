@@ -82,7 +82,7 @@ class Explorer:
     def _choose(self, y, deepest: bool):
         """A boundary point of the first link (hand → first object) to approach."""
         m = self.model
-        firsts = [h for h in m.pushed_by(0) if m.boundary_between(0, h) is not None and h in m.maps]
+        firsts = [h for h in m.pushed_by(0) if m.boundary_between(0, h) is not None and m.map_between(0, h) is not None]
         if not firsts:
             return None
         h = firsts[self.rng.integers(len(firsts))]
@@ -93,12 +93,13 @@ class Explorer:
             return None
         # aim where pushes were observed (every contact, moved to the object's position);
         # the push direction and the outward normal come from the observed push
-        seen = b.contacts_now(y[b.pushed_cols], m.maps[h])
+        gmap = m.map_between(0, h)
+        seen = b.contacts_now(y[b.pushed_cols], gmap)
         if not len(seen):
             return None
         signs = np.sign(b.contact_dv[:, 0])
         u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
-        straight = np.array([abs(float(ui @ -b.push_normal(m.maps[h], dv))) for ui, dv in zip(u, b.contact_dv)])
+        straight = np.array([abs(float(ui @ -b.push_normal(gmap, dv))) for ui, dv in zip(u, b.contact_dv)])
         # Coverage by design: step 3 alternates the push direction from episode to episode
         # (both faces, so the reach region extends both ways) and flips it when a push
         # started moving a further object; step 5 pushes toward where the next object was
@@ -112,7 +113,7 @@ class Explorer:
             idx = np.arange(len(seen))
         i = int(idx[self.rng.integers(len(idx))])
         p, sign = seen[i], float(signs[i]) or 1.0
-        n = b.push_normal(m.maps[h], np.array([sign]))
+        n = b.push_normal(gmap, np.array([sign]))
         if len(p) == 2:  # try new contacts beside the known ones: heights become diverse
             p = p + self.rng.uniform(-LATERAL, LATERAL) * np.array([-n[1], n[0]])
         hand = y[m.groups[0]]
@@ -137,18 +138,22 @@ class Explorer:
             return r.dtheta, None
         tip = plan["tip"]
         if plan.get("anchor") is None:
-            plan["anchor"] = {m.pusher_of(tip): (hand.copy(), y[m.groups[tip]].copy())}
+            plan["anchor"] = {0: (hand.copy(), y[m.groups[tip]].copy())}
         mag = PUSH_STEP * self.rng.uniform(0.7, 1.0)
         dy = plan["sign"] * mag * np.ones(len(m.groups[tip]))
         allow = frozenset(m.pushed_by(tip)) if plan["deepest"] else frozenset()
-        r = self.motion.step(y, th, tip, dy, allow_touch=allow, anchors=plan["anchor"])
-        return r.dtheta, (m.tip_mode(tip), *[m.tip_mode(h) for h in allow])
+        r = self.motion.step(y, th, tip, dy, allow_touch=allow, anchors=plan["anchor"], chain=[0, tip])
+        return r.dtheta, (self._mode(tip), *[self._mode(tip, h) for h in allow])
+
+    def _mode(self, *groups) -> int | None:
+        """The mode in which the hand pushes ``groups`` in turn (a first link, direct or not)."""
+        return self.model.discovery.mode_of_groups([0, *groups])
 
     def _toward_next(self, h, y) -> float:
         """+1/−1: the direction of group h toward where a group it pushes was seen to start moving."""
         m = self.model
         for nxt in m.pushed_by(h):
-            mode = m.tip_mode(nxt)
+            mode = self._mode(h, nxt)
             if mode is None:
                 continue
             seen = self.disc.mode_data(mode)["y"]
@@ -174,15 +179,15 @@ class Explorer:
             else:
                 plan["since"] += 1
             return None if plan["since"] > 8 or mode not in (None, m.tip_mode(0)) else plan
-        tip_mode = m.tip_mode(plan["tip"])
+        tip_mode = self._mode(plan["tip"])
         if plan["stage"] == "touch":
             if mode == tip_mode:
                 plan["stage"] = "push"
             plan["travel"] = plan.get("travel", 0.0) + float(np.linalg.norm(hand - prev.y[m.groups[0]]))
             return None if plan["travel"] > 0.12 or plan["stall"] > 5 else plan
         # pushing: deeper mode reached → explore there; mode lost for a while → approach again
-        deeper = [h for h in m.pushed_by(plan["tip"]) if m.tip_mode(h) is not None and mode == m.tip_mode(h)]
-        if not plan["deepest"] and mode is not None and mode != tip_mode and \
+        deeper = [h for h in m.pushed_by(plan["tip"]) if self._mode(plan["tip"], h) is not None and mode == self._mode(plan["tip"], h)]
+        if not plan["deepest"] and mode is not None and tip_mode is not None and mode != tip_mode and \
                 set(m.mode_groups(tip_mode)) < set(self.disc.mode_groups_[mode]):
             # step 3 keeps mode 2: a push that started moving a further object (found
             # online, so not yet in the model's boundaries) is ended and turned around
@@ -193,7 +198,7 @@ class Explorer:
             # the disc, so the poorly-known disc → box mapping is not needed yet
             plan["lost"] = 0
             return plan
-        if mode != tip_mode and not (mode is not None and mode in [m.tip_mode(h) for h in m.pushed_by(plan["tip"])]):
+        if mode != tip_mode and not (mode is not None and mode in [self._mode(plan["tip"], h) for h in m.pushed_by(plan["tip"])]):
             plan["lost"] += 1
             if plan["lost"] >= 3:
                 return None

@@ -53,6 +53,7 @@ class Model:
     reach: ReachDatabase
     stats: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    links: dict[tuple[int, int], GroupMap] = field(default_factory=dict)  # direct pushes beside the chain
 
     # -- structure (what the planner and ChainMotion ask) ------------------------------------
     @property
@@ -63,17 +64,42 @@ class Model:
         p = self.discovery.pushers_[g]
         return None if p is None or p < 0 else int(p)
 
+    def pushers(self, h: int) -> list[int]:
+        """Every group seen pushing ``h``: its pusher in the chain, then any direct ones
+        (:mod:`planshift.learning.links`)."""
+        p = self.pusher_of(h)
+        return ([] if p is None else [p]) + sorted(q for (q, g) in self.links if g == h)
+
     def pushed_by(self, g: int) -> list[int]:
-        return [h for h in range(len(self.groups)) if self.pusher_of(h) == g]
+        chain = [h for h in range(len(self.groups)) if self.pusher_of(h) == g]
+        return chain + sorted(h for (q, h) in self.links if q == g and h not in chain)
+
+    def map_between(self, pusher: int, pushed: int) -> GroupMap | None:
+        """The motion mapping of ``pusher`` pushing ``pushed`` (III.11), or None if not learned."""
+        if self.pusher_of(pushed) == pusher:
+            return self.maps.get(pushed)
+        return self.links.get((pusher, pushed))
 
     def boundary_between(self, pusher: int, pushed: int) -> Boundary | None:
         return self.boundaries.get((pusher, pushed))
 
     def chain(self, tip: int) -> list[int]:
+        """The discovery's chain from the hand to ``tip`` (paper II)."""
         out = [tip]
         while self.pusher_of(out[-1]) is not None:
             out.append(self.pusher_of(out[-1]))
         return out[::-1]
+
+    def chains(self, tip: int) -> list[list[int]]:
+        """Every chain from the hand to ``tip`` through the chain's and the direct links, shortest first."""
+        if self.pusher_of(tip) is None:
+            return [[tip]]
+        out = [c + [tip] for q in self.pushers(tip) for c in self.chains(q) if tip not in c]
+        return sorted(out, key=lambda c: (len(c), c != self.chain(tip)))
+
+    def chain_modes(self, chain: list[int]) -> tuple:
+        """τ of a chain: the mode of each of its prefixes (None where never seen)."""
+        return tuple(self.discovery.mode_of_groups(chain[: k + 1]) for k in range(len(chain)))
 
     def tip_mode(self, group: int) -> int | None:
         return self.discovery.tip_mode(group)
@@ -87,6 +113,14 @@ class Model:
     def tip_of_mode(self, mode: int) -> int:
         gs = self.mode_groups(mode)
         return max(gs, key=lambda g: len(self.chain(g)))
+
+    def chain_of_mode(self, mode: int) -> list[int] | None:
+        """The chain whose groups are exactly the mode's (None: the mode contradicts every chain)."""
+        gs = set(self.mode_groups(mode))
+        for c in self.chains(self.tip_of_mode(mode)):
+            if set(c) == gs:
+                return c
+        return None
 
     def group_of(self, index: int) -> int | None:
         return self.discovery.group_of(index)
@@ -126,6 +160,7 @@ class Model:
             "discovery": self.discovery.to_arrays(),
             "kin": self.kin.to_arrays(),
             "maps": {str(g): m.to_arrays() for g, m in self.maps.items()},
+            "links": {f"{q}-{h}": m.to_arrays() for (q, h), m in self.links.items()},
             "boundaries": {f"{p}-{q}": b.to_tree() for (p, q), b in self.boundaries.items()},
             "reach": {"meta": reach_meta, "arrays": reach_arrays},
             "stats": self.stats,
@@ -146,6 +181,8 @@ class Model:
                 discovery=ModeDiscovery.from_arrays(t["discovery"]),
                 kin=Kinematics.from_arrays(t["kin"]),
                 maps={int(g): GroupMap.from_arrays(m) for g, m in t["maps"].items()},
+                links={tuple(int(x) for x in k.split("-")): GroupMap.from_arrays(m)
+                       for k, m in t.get("links", {}).items()},
                 boundaries={tuple(int(x) for x in k.split("-")): Boundary.from_tree(b) for k, b in t["boundaries"].items()},
                 reach=ReachDatabase.from_arrays(t["reach"]["meta"], t["reach"]["arrays"]),
                 stats=dict(t["stats"]),

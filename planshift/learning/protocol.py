@@ -26,6 +26,7 @@ from planshift.world.babble import babble
 from planshift.errors import InvalidInputError, PlanshiftError
 from planshift.learning.explore import Explorer
 from planshift.learning.frontier import FrontierExplorer, sweep_joints
+from planshift.learning.links import direct_links
 from planshift.boundary.learned import Boundary
 from planshift.mapping.adapters import GroupMap, Kinematics
 from planshift.learning.model import Model, Settings
@@ -169,8 +170,17 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
             continue
         maps[h] = GroupMap().fit_steps(md["y_prev"][:, groups[p]], md["y"][:, groups[p]],
                                        md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
+    # direct pushes beside the chain (planshift.learning.links): a mapping from their own mode
+    links: dict[tuple[int, int], GroupMap] = {}
+    link_modes = {}
+    for q, h, mode in direct_links(disc):
+        md = disc.mode_data(mode)
+        links[(q, h)] = GroupMap().fit_steps(md["y_prev"][:, groups[q]], md["y"][:, groups[q]],
+                                             md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
+        link_modes[(q, h)] = mode
     boundaries = dict(prev.boundaries) if prev is not None else {}
     if refit_boundaries:
+        todo = []
         for (lo, up), bd in disc.B_.items():
             if bd.n_upper < 5 or bd.n_lower < 5 or bd.pushed not in maps:
                 continue
@@ -179,26 +189,39 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
             # push it is not part of) would overwrite it with the wrong data
             if lo != disc.tip_mode(bd.pusher) or up != disc.tip_mode(bd.pushed):
                 continue
-            if refit_boundaries == "new" and (bd.pusher, bd.pushed) in boundaries:
+            todo.append((lo, up, bd.pusher, bd.pushed, bd.x, bd.d))
+        lab = data["mode"]
+        for (q, h), up in link_modes.items():  # B_ij of a direct link, from the stored steps (III.6)
+            lo = disc.tip_mode(q)
+            sel = (lab == lo) | (lab == up)
+            d = np.where(lab[sel] == lo, 1, -1)
+            if lo is not None and np.count_nonzero(d > 0) >= 5 and np.count_nonzero(d < 0) >= 5:
+                todo.append((lo, up, q, h, data["y"][sel][:, groups[q] + groups[h]], d))
+        for lo, up, pusher, pushed, x, d in todo:
+            if refit_boundaries == "new" and (pusher, pushed) in boundaries:
                 continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
-            # The planner and mode keeping use F's shape near the contacts, which
-            # held-out accuracy does not measure: with the SVM's faster defaults
-            # (400 points, nearest-first subsampling) random disc targets
-            # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
-            # (bench/README.md), so learning keeps the validated working sets.
-            svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS,
-                              near_fraction=0.0).fit(bd.x, bd.d)
-            F = svm.decision_function(bd.x)
-            nl = len(groups[bd.pusher])
-            b = Boundary(lower=lo, upper=up, pusher=bd.pusher, pushed=bd.pushed,
-                         pusher_cols=list(bd.columns[:nl]), pushed_cols=list(bd.columns[nl:]), svm=svm,
-                         f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
-            md = disc.mode_data(up)
-            b.set_contacts(md["y_prev"], md["y"])
-            b.fit_curves(bd.x, bd.d, n_nodes=settings.n_nodes)
-            boundaries[(bd.pusher, bd.pushed)] = b
-    return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps,
+            boundaries[(pusher, pushed)] = _fit_boundary(disc, settings, seed, lo, up, pusher, pushed, x, d)
+    return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps, links=links,
                  boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}))
+
+
+def _fit_boundary(disc, settings, seed, lo, up, pusher, pushed, x, d) -> Boundary:
+    """The SVM, the contacts and the curves of one boundary B_ij (III.6–III.9, III-E)."""
+    groups = disc.groups_
+    # The planner and mode keeping use F's shape near the contacts, which
+    # held-out accuracy does not measure: with the SVM's faster defaults
+    # (400 points, nearest-first subsampling) random disc targets
+    # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
+    # (bench/README.md), so learning keeps the validated working sets.
+    svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS, near_fraction=0.0).fit(x, d)
+    F = svm.decision_function(x)
+    b = Boundary(lower=lo, upper=up, pusher=pusher, pushed=pushed,
+                 pusher_cols=list(groups[pusher]), pushed_cols=list(groups[pushed]), svm=svm,
+                 f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
+    md = disc.mode_data(up)
+    b.set_contacts(md["y_prev"], md["y"])
+    b.fit_curves(x, d, n_nodes=settings.n_nodes)
+    return b
 
 
 def _reach(model: Model) -> ReachDatabase:
@@ -208,9 +231,11 @@ def _reach(model: Model) -> ReachDatabase:
     modes = range(len(disc.modes_))
     sizes = {m: model.mode_size(m) for m in modes}
 
+    chains = {m: model.chain_of_mode(m) for m in modes}
+
     def label(i, j, y):
-        tip = model.tip_of_mode(j)
-        b = model.boundary_between(model.pusher_of(tip), tip)
+        c = chains[j]
+        b = model.boundary_between(c[-2], c[-1]) if c is not None and len(c) > 1 else None
         if b is None:
             return ("c0:0", "0")
         return b.label_of(y, s_step=model.settings.s_step)
@@ -218,7 +243,7 @@ def _reach(model: Model) -> ReachDatabase:
     tracker = TransitionTracker(db, tip_group={m: model.tip_of_mode(m) for m in modes},
                                 group_values=lambda g, y: y[model.groups[g]], sizes=sizes,
                                 label_transition=label, base_mode=model.tip_mode(0),
-                                consistent=lambda m: set(model.mode_groups(m)) == set(model.chain(model.tip_of_mode(m))))
+                                consistent=lambda m: chains[m] is not None)
     data = disc.all_data()
     ep_prev = None
     for y, mode, ep in zip(data["y"], data["mode"], data["episode"]):

@@ -138,7 +138,7 @@ def inside_object(model, y: np.ndarray, point, margin: float = 0.01) -> int | No
     p = np.asarray(point, float).reshape(-1)
     for h in model.pushed_by(0):
         b = model.boundary_between(0, h)
-        if b is None or h not in model.maps or b.contact_x is None or len(b.contact_x) < 4:
+        if b is None or model.map_between(0, h) is None or b.contact_x is None or len(b.contact_x) < 4:
             continue
         poly = object_polygon(model, b, y, certain=True)
         e = np.roll(poly, -1, axis=0) - poly

@@ -30,7 +30,8 @@ class ChainMotion:
     Parameters
     ----------
     learned : has ``groups`` (index lists), ``pusher_of`` (group -> pusher group or None),
-        ``pushed_by`` (group -> list of groups it pushes), ``boundary_between(pusher, pushed)``
+        ``pushed_by`` (group -> list of groups it pushes), ``boundary_between(pusher, pushed)``,
+        optionally ``map_between(pusher, pushed)`` (the mapping of one link; else ``maps[pushed]``),
         (a :class:`planshift.boundary.learned.Boundary` or None), ``kin`` (θ → hand map with
         ``dtheta(theta, dhand)``) and ``maps`` (pushed group -> map with
         ``dlower(y_lower, y_upper, dy_upper)``).
@@ -47,17 +48,25 @@ class ChainMotion:
             out.append(self.L.pusher_of(out[-1]))
         return out[::-1]
 
+    def _map(self, lower: int, upper: int):
+        between = getattr(self.L, "map_between", None)
+        return between(lower, upper) if between is not None else self.L.maps[upper]
+
     def step(self, y: np.ndarray, theta: np.ndarray, tip: int, dy_tip: np.ndarray, *,
-             allow_touch: frozenset = frozenset(), keep: bool = True, anchors: dict | None = None) -> StepResult:
+             allow_touch: frozenset = frozenset(), keep: bool = True, anchors: dict | None = None,
+             chain: list[int] | None = None) -> StepResult:
         """Δθ realising ``dy_tip`` for the chain ending in ``tip``.
 
         ``allow_touch`` holds the groups the tip may touch this step (the next transition).
         ``anchors`` maps a pusher group to (its contact point, the pushed group's value then): the
         contact moves with the pushed group by the mapping (III.11), and the pusher is held on it
         across the push direction, so it does not slide off the face over a long push (ours).
+        ``chain`` is the chain from the hand to ``tip`` to push along (default: the discovery's;
+        another through a direct link, :meth:`planshift.learning.model.Model.chains`).
         """
         L = self.L
-        chain = self.chain(tip)
+        chain = list(chain) if chain is not None else self.chain(tip)
+        chain = chain[: chain.index(tip) + 1]
         g = {k: np.asarray(y[L.groups[k]], float) for k in chain}
         dy = {tip: np.asarray(dy_tip, float)}
         kept = True
@@ -77,10 +86,11 @@ class ChainMotion:
                 dy[tip], ok = keep_mode(x, dy[tip], checks, self.cfg)
                 kept &= ok
         for upper, lower in zip(chain[::-1], chain[::-1][1:]):  # down the chain, III.11
-            d_low = L.maps[upper].dlower(g[lower], g[upper], dy[upper])
+            gmap = self._map(lower, upper)
+            d_low = gmap.dlower(g[lower], g[upper], dy[upper])
             if anchors and lower in anchors:
                 a, qa = anchors[lower]
-                expected = a + L.maps[upper].dlower_global(g[upper] + dy[upper] - qa)
+                expected = a + gmap.dlower_global(g[upper] + dy[upper] - qa)
                 err = expected - g[lower] - d_low
                 u = d_low / (np.linalg.norm(d_low) + 1e-12)
                 d_low = d_low + 0.5 * (err - (err @ u) * u)

@@ -24,7 +24,7 @@ import numpy as np
 
 def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and radius of a disc enclosing every observed contact, moved to the object's position."""
-    pts = b.contacts_now(y[b.pushed_cols], model.maps[b.pushed])
+    pts = b.contacts_now(y[b.pushed_cols], model.map_between(b.pusher, b.pushed))
     lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
     c = 0.5 * (lo + hi)  # the faces' midpoint: one face usually holds most contacts
     return c, float(np.max(np.linalg.norm(np.clip(pts, lo, hi) - c, axis=1)))
@@ -48,7 +48,7 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
       middle (the nearest 5 % beyond the contacts): what is known free, not only what is
       known occupied, so that a route around it does not graze an edge no push touched.
     """
-    gmap = model.maps[b.pushed]
+    gmap = model.map_between(b.pusher, b.pushed)
     pts = b.contacts_now(y[b.pushed_cols], gmap)
     if pts.shape[1] != 2 or len(pts) < 2 or b.contact_dv is None or len(b.contact_dv) != len(pts):
         c, rad = object_disc(model, b, y)
@@ -86,7 +86,7 @@ def _free_hand(model, b, y: np.ndarray) -> np.ndarray:
     """Hand positions of the lower mode (the hand moving, the object not), moved to the object's present value."""
     key = "_free_hand"
     cached = getattr(b, key, None)
-    gmap = model.maps[b.pushed]
+    gmap = model.map_between(b.pusher, b.pushed)
     if cached is None or cached[0] is not gmap:
         data = model.discovery.mode_data(b.lower)["y"]
         hand, q = data[:, b.pusher_cols], data[:, b.pushed_cols]
@@ -123,7 +123,7 @@ def obstacles(model, y: np.ndarray) -> list[np.ndarray]:
     out = []
     for h in model.pushed_by(0):
         b = model.boundary_between(0, h)
-        if b is not None and h in model.maps and b.contact_x is not None and len(b.contact_x):
+        if b is not None and model.map_between(0, h) is not None and b.contact_x is not None and len(b.contact_x):
             out.append(object_polygon(model, b, y))
     return out
 
@@ -229,5 +229,5 @@ def route(model, hand: np.ndarray, staging: np.ndarray, polys: list[np.ndarray],
 def contact_quality(model, b, point: np.ndarray, normal: np.ndarray, y: np.ndarray) -> float:
     """|cos| between the contact normal and the direction the pusher moves when pushing (1 = straight push)."""
     tip = b.pushed
-    probe = model.maps[tip].dlower(point, y[b.pushed_cols], np.ones(len(b.pushed_cols)))
+    probe = model.map_between(b.pusher, tip).dlower(point, y[b.pushed_cols], np.ones(len(b.pushed_cols)))
     return float(abs(probe @ normal) / (np.linalg.norm(probe) + 1e-12))

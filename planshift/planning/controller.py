@@ -68,7 +68,7 @@ class Controller:
     # -- state -----------------------------------------------------------------------------
     def _reset_stage(self) -> None:
         self.k = 0                 # index into the chain: groups chain[0..k] are moving
-        self.chain = self.model.chain(self.plan.group)
+        self.chain = list(self.plan.chain) or self.model.chain(self.plan.group)
         self.sub = "route"         # route → touch → (next k) … → target; backoff before a re-plan
         self.ways = None
         self.anchors: dict = {}
@@ -247,7 +247,7 @@ class Controller:
                 d = self.ways[0] - ytip
                 dist = float(np.linalg.norm(d))
             step = d / max(dist, 1e-12) * min(beta, dist)  # Alg. II (c)-i
-            r = self.motion.step(y, theta, tip, step, anchors=self.anchors,
+            r = self.motion.step(y, theta, tip, step, anchors=self.anchors, chain=self.chain,
                                  allow_touch=self._in_the_way(y, tip, ytip + d) if tip != 0 else frozenset())
             if tip == self.plan.group:
                 self._cmd = r.dy[tip]
@@ -274,10 +274,10 @@ class Controller:
                     self.sub = "touch"
                     self._touch_n = n
             step = d / max(dist, 1e-12) * min(beta, dist)
-            return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors).dtheta
+            return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors, chain=self.chain).dtheta
         # touch: into the boundary until the next group moves
         self.touch_travel += 0.5 * beta
-        return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n,
+        return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n, chain=self.chain,
                                 allow_touch=frozenset({chain[k + 1]}), anchors=self.anchors).dtheta
 
     def _in_the_way(self, y, tip, goal) -> frozenset:
@@ -288,9 +288,9 @@ class Controller:
         now = y[m.groups[tip]]
         for h in m.pushed_by(tip):
             b = m.boundary_between(tip, h)
-            if b is None or h not in m.maps or b.contact_x is None or not len(b.contact_x):
+            if b is None or m.map_between(tip, h) is None or b.contact_x is None or not len(b.contact_x):
                 continue
-            c = np.median(b.contacts_now(y[b.pushed_cols], m.maps[h]), axis=0)
+            c = np.median(b.contacts_now(y[b.pushed_cols], m.map_between(tip, h)), axis=0)
             if float((c - now) @ (np.asarray(goal) - c)) > 0:
                 out.add(h)
         return frozenset(out)
@@ -301,7 +301,7 @@ class Controller:
         delta = y[b.pushed_cols] - at_plan
         if not np.any(delta):
             return np.zeros(len(b.pusher_cols))
-        return self.model.maps[b.pushed].dlower_global(delta)
+        return self.model.map_between(b.pusher, b.pushed).dlower_global(delta)
 
     def _hand_route(self, y, goal):
         return route(self.model, y[self.model.groups[0]], goal, obstacles(self.model, y), margin=0.06)

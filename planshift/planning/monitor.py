@@ -68,11 +68,14 @@ class MotionMonitor:
         self._prev = y.copy()
         m = self.model
         groups = {g for g, idx in enumerate(m.groups) if np.any(moved[idx])}
-        for g in list(groups):  # an object moves only when its pusher does (paper II)
-            p = m.pusher_of(g)
-            while p is not None:
-                groups.add(p)
-                p = m.pusher_of(p)
+        pushers = getattr(m, "pushers", None)
+        todo = list(groups)
+        while todo:  # an object moves only when one of its pushers does (paper II)
+            g = todo.pop()
+            ps = pushers(g) if pushers is not None else [p for p in [m.pusher_of(g)] if p is not None]
+            if ps and not any(p in groups for p in ps):
+                groups.add(ps[0])  # the chain's pusher, whose step was lost in the noise
+                todo.append(ps[0])
         if not groups:
             return None
         return m.discovery.mode_of_groups(sorted(groups))

@@ -52,6 +52,7 @@ class Plan:
     reach_relaxed: bool = False
     reach_distance: float | None = 0.0
     reach_extrapolated: bool = False
+    chain: list[int] = field(default_factory=list)  # the groups pushed along, hand first
     timings_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -68,6 +69,7 @@ class Plan:
             "reach_relaxed": self.reach_relaxed,
             "reach_distance": self.reach_distance,
             "reach_extrapolated": self.reach_extrapolated,
+            "chain": list(self.chain),
         }
 
 
@@ -115,15 +117,29 @@ def plan(model, *, observation, joints, target) -> Plan:
     group = owners.pop()
     if sorted(model.groups[group]) != idx:
         raise UnreachableTargetError(f"indices {idx} are only part of group {model.groups[group]}; give a value for each of its variables")
-    chain = model.chain(group)
-    tau = tuple(model.tip_mode(g) for g in chain)
+    goal = np.array([tgt[i] for i in model.groups[group]])
+    _check_stop(model, group, y[model.groups[group]], goal)
+    # the discovery's chain, or one through a direct push (planshift.learning.links), shortest first
+    errors = []
+    for chain in model.chains(group):
+        try:
+            return _plan_chain(model, y, tgt, group, goal, chain, t0)
+        except UnreachableTargetError as exc:
+            errors.append((chain == model.chain(group), exc))
+    raise next((e for primary, e in errors if primary), errors[0][1])
+
+
+def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
+    """Steps 2–3 and the via points along one chain from the hand to ``group``."""
+    import time
+
+    tau = model.chain_modes(chain)
     if None in tau:
         raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed: "
                                      "learn with a larger budget", kind="unexplored")
     if tau not in model.reach.transitions and not _links_observed(model, chain):
         raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed: "
                                      "learn with a larger budget", kind="unexplored")
-    goal = np.array([tgt[i] for i in model.groups[group]])
     # step 3: g† — bins of the current positions, boundary parameters whose R holds the target
     want_bins = tuple(bin_label(y[model.groups[h]], model.settings.bin_width) for h in chain[1:])
     best = None
@@ -148,7 +164,6 @@ def plan(model, *, observation, joints, target) -> Plan:
                     "reaches over the observed joint range")
     t1 = time.perf_counter()
     g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
-    _check_stop(model, group, y[model.groups[group]], goal)
     via, predicted = _via_points(model, y, chain, g, goal)
     for v in via:  # an object that pushes must not have to go past where it was seen stopped
         if v["boundary"][0] != 0:
@@ -170,7 +185,8 @@ def plan(model, *, observation, joints, target) -> Plan:
                            default=None)
     return Plan(target=tgt, group=group, target_mode=tau[-1], tau=tau, g=g,
                 mode_sequence=[model.mode_groups(m) for m in tau], via_points=via, predicted=predicted,
-                reach_relaxed=off > 0, reach_distance=None if dist is None else round(dist, 5), reach_extrapolated=best is None,
+                reach_relaxed=off > 0, reach_distance=None if dist is None else round(dist, 5),
+                reach_extrapolated=best is None, chain=list(chain),
                 timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
 
 
@@ -203,7 +219,7 @@ def _links_observed(model, chain) -> bool:
     """
     for pusher, pushed in zip(chain, chain[1:]):
         b = model.boundary_between(pusher, pushed)
-        if b is None or b.contact_x is None or not len(b.contact_x) or pushed not in model.maps:
+        if b is None or b.contact_x is None or not len(b.contact_x) or model.map_between(pusher, pushed) is None:
             return False
     return True
 
@@ -227,27 +243,28 @@ def _via_points(model, y, chain, g, goal):
     for k in range(len(links) - 1, -1, -1):
         pusher, pushed = links[k]
         b = model.boundary_between(pusher, pushed)
-        if b is None or b.contact_x is None or not len(b.contact_x) or pushed not in model.maps:
+        if b is None or b.contact_x is None or not len(b.contact_x) or model.map_between(pusher, pushed) is None:
             raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}: "
                                          "learn with a larger budget", kind="unexplored")
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
         point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
-        info["pusher_end"] = (point + model.maps[pushed].dlower_global(total)).tolist()
+        gmap = model.map_between(pusher, pushed)
+        info["pusher_end"] = (point + gmap.dlower_global(total)).tolist()
         points[k] = (point, info)
         nxt_goal = point
         # the pusher travels to its via point, then along with everything it pushes (III.11)
-        total = (point - y[b.pusher_cols]) + model.maps[pushed].dlower_global(total)
+        total = (point - y[b.pusher_cols]) + gmap.dlower_global(total)
     via, predicted = [], []
     for k, (pusher, pushed) in enumerate(links):
         point, info = points[k]
         start = y[model.groups[pusher]] if k == 0 else points[k - 1][0] * 0 + y[model.groups[pusher]]
         via.append({"boundary": [pusher, pushed], "point": point.tolist(), **info})
-        predicted.append({"mode": model.mode_groups(model.tip_mode(pusher)), "group": pusher,
+        predicted.append({"mode": chain[: k + 1], "group": pusher,
                           "from": start.tolist(), "to": point.tolist(),
                           "length": float(np.linalg.norm(point - start))})
     tip = chain[-1]
-    predicted.append({"mode": model.mode_groups(model.tip_mode(tip)), "group": tip,
+    predicted.append({"mode": list(chain), "group": tip,
                       "from": y[model.groups[tip]].tolist(), "to": np.asarray(goal).tolist(),
                       "length": float(np.linalg.norm(np.asarray(goal) - y[model.groups[tip]]))})
     return via, predicted
@@ -264,7 +281,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     push normal only.
     """
     y_pushed = y[b.pushed_cols]
-    gmap = model.maps[b.pushed]
+    gmap = model.map_between(b.pusher, b.pushed)
     seen = b.contacts_now(y_pushed, gmap)
     signs = np.sign(b.contact_dv)
     match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
