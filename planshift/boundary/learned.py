@@ -93,14 +93,20 @@ class Boundary:
         return best, self.curves[best]
 
     def contacts_now(self, y_pushed_now: np.ndarray, group_map) -> np.ndarray:
-        """Every observed contact, moved to where the pushed group is now with the mapping (III.11)."""
+        """Every observed contact, moved to where the pushed group is now with the mapping (III.11):
+        carried along as the mapping's contacts moved with their object (``follow_``, see
+        :class:`planshift.mapping.adapters.GroupMap`)."""
         if self.contact_x is None or not len(self.contact_x):
             return np.empty((0, len(self.pusher_cols)))
         nl = len(self.pusher_cols)
         now = np.asarray(y_pushed_now, float).reshape(-1)
         # moved with the mapping's global linear fit: a local Jacobian extrapolates badly
         # over the long shifts between where a contact was seen and where the object is now
-        return np.array([x[:nl] + group_map.dlower_global(now - x[nl:]) for x in self.contact_x])
+        X = self.contact_x
+        follow = getattr(group_map, "follow_", None)
+        if follow is None:  # a map without the follow slope: its P⁺
+            return np.array([x[:nl] + group_map.dlower_global(now - x[nl:]) for x in X])
+        return X[:, :nl] + (now[None, :] - X[:, nl:]) @ follow.T
 
     def supported(self, x: np.ndarray, radius: float = 0.08) -> bool:
         """Is there observed contact data within ``radius`` of x?  Where there is none, F

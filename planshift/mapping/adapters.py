@@ -29,7 +29,37 @@ class Kinematics(KinematicMap):
 
 
 class GroupMap(PushMap):
-    """Pushed group j → pusher i: ``dlower`` is III.11 at the current x = [y(i); y(j)]."""
+    """Pushed group j → pusher i: ``dlower`` is III.11 at the current x = [y(i); y(j)].
+
+    ``dfollow`` is how a contact moves with the pushed group (ours): along the pushed
+    group's own line of motion (its rail), seen in the pusher's space.  P⁺ is the pusher's
+    step that *makes* a push, along the average contact normal; for a box pushed on a face
+    the two agree, but for a disc pushed off-centre the normal is not the rail and a contact
+    carried along P⁺ drifts off.  Two models of the pushing steps' pusher positions p at
+    pushed values q: flat faces (``n·(p − P⁺q)`` constant per push direction) or a circle
+    about a centre moving along a line ρ (``|p − ρq − c| = R``, robust least squares).  When
+    the circle explains the contacts at least twice as well (median residual), ρ is the
+    line; otherwise — faces, a 1-D pusher, too few pushes — P⁺ is.
+    """
+
+    def fit(self, x, du, dv) -> "GroupMap":
+        super().fit(x, du, dv)
+        X, dv = np.asarray(x, float), np.asarray(dv, float)
+        self.follow_ = np.linalg.pinv(self.P_global_)  # P⁺: the fallback
+        if self.d_j_ == 1 and self.d_i_ == 2 and len(X) >= 20 and float(np.ptp(X[:, 2])) > 0.05:
+            p, q, rho0 = X[:, :2], X[:, 2], self.follow_[:, 0]
+            n = rho0 / (np.linalg.norm(rho0) + 1e-12)
+            along, side = (p - q[:, None] * rho0) @ n, np.sign(dv[:, 0])
+            faces = np.concatenate([np.abs(along[side == s] - np.median(along[side == s]))
+                                    for s in (1.0, -1.0) if np.any(side == s)])
+            circle = _circle_line(p, q, rho0)
+            if circle is not None and circle[1] < 0.5 * float(np.median(faces)):
+                self.follow_ = circle[0][:, None]
+        return self
+
+    def dfollow(self, dy_up) -> np.ndarray:
+        """The displacement of a contact carried along while the pushed group moves by ``dy_up``."""
+        return self.follow_ @ np.asarray(dy_up, float).reshape(-1)
 
     def fit_steps(self, y_low_prev, y_low, y_up_prev, y_up) -> "GroupMap":
         """Fit from consecutive observations of the mode in which i pushes j."""
@@ -46,3 +76,27 @@ class GroupMap(PushMap):
     def dlower_global(self, dy_up) -> np.ndarray:
         """The global robust fit's inverse: for moving a contact far (no local extrapolation)."""
         return damped_pinv_solve(self.P_global_, np.asarray(dy_up, float).reshape(-1), self.damping)
+
+
+def _circle_line(p: np.ndarray, q: np.ndarray, rho0: np.ndarray):
+    """(ρ, median |residual|) of points p (N, 2) on a circle whose centre moves along ρ with q (N,), or None."""
+    from scipy.optimize import least_squares
+
+    c0 = np.median(p - q[:, None] * rho0, axis=0)
+    r0 = float(np.median(np.linalg.norm(p - q[:, None] * rho0 - c0, axis=1)))
+    if r0 < 1e-3:
+        return None
+
+    def res(z):
+        return np.linalg.norm(p - q[:, None] * z[:2] - z[2:4], axis=1) - z[4]
+
+    sol = least_squares(res, np.r_[rho0, c0, r0], loss="soft_l1", f_scale=0.01 * r0, max_nfev=200)
+    if not sol.success or sol.x[4] <= 0:
+        return None
+    # the arc must be seen over an angle, or the centre and the line trade off
+    d = p - q[:, None] * sol.x[:2] - sol.x[2:4]
+    ang = np.sort(np.arctan2(d[:, 1], d[:, 0]))
+    gaps = np.diff(np.r_[ang, ang[0] + 2 * np.pi])
+    if 2 * np.pi - float(np.max(gaps)) < 0.5:
+        return None
+    return sol.x[:2], float(np.median(np.abs(res(sol.x))))

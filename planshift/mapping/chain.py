@@ -90,7 +90,7 @@ class ChainMotion:
             d_low = gmap.dlower(g[lower], g[upper], dy[upper])
             if anchors and lower in anchors:
                 a, qa = anchors[lower]
-                expected = a + gmap.dlower_global(g[upper] + dy[upper] - qa)
+                expected = a + gmap.dfollow(g[upper] + dy[upper] - qa)
                 err = expected - g[lower] - d_low
                 u = d_low / (np.linalg.norm(d_low) + 1e-12)
                 d_low = d_low + 0.5 * (err - (err @ u) * u)

@@ -36,8 +36,8 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
     The observed contacts, moved to the object's present position, are hand centres
     touching it: the object grown by the hand covers them.  The hand-alone observations
     (the lower mode), moved with the object likewise, are hand centres that did *not*
-    touch it: the object ends before them.  In the frame of the push axis (the direction
-    the mapping moves the hand to push the object forward):
+    touch it: the object ends before them.  In the frame of the object's line of motion
+    in the hand's space (``GroupMap.follow_``):
 
     * along it, between the two faces — each the median contact of the pushes from that
       side; where pushes were seen from one side only, the depth behind that face is how
@@ -54,7 +54,9 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
         c, rad = object_disc(model, b, y)
         a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
         return c + rad / np.cos(np.pi / 16) * np.stack([np.cos(a), np.sin(a)], axis=1)
-    ax = -b.push_normal(gmap, np.ones(len(b.pushed_cols)))  # the hand's direction when pushing "+"
+    follow = getattr(gmap, "follow_", None)  # the object's line of motion in the hand's space
+    ax = follow[:, 0] / np.linalg.norm(follow[:, 0]) if follow is not None else \
+        -b.push_normal(gmap, np.ones(len(b.pushed_cols)))
     lat = np.array([-ax[1], ax[0]])
     sign = np.sign(b.contact_dv[:, 0])
     along, across = pts @ ax, pts @ lat
@@ -90,11 +92,11 @@ def _free_hand(model, b, y: np.ndarray) -> np.ndarray:
     if cached is None or cached[0] is not gmap:
         data = model.discovery.mode_data(b.lower)["y"]
         hand, q = data[:, b.pusher_cols], data[:, b.pushed_cols]
-        # dlower_global is linear: hand + P⁺(q_now − q) = (hand − P⁺q) + P⁺q_now
-        base = hand - np.array([gmap.dlower_global(v) for v in q]) if len(q) else np.empty((0, len(b.pusher_cols)))
+        # dfollow is linear: hand + F(q_now − q) = (hand − Fq) + Fq_now
+        base = hand - np.array([gmap.dfollow(v) for v in q]) if len(q) else np.empty((0, len(b.pusher_cols)))
         cached = (gmap, base)
         setattr(b, key, cached)
-    return cached[1] + gmap.dlower_global(y[b.pushed_cols])
+    return cached[1] + gmap.dfollow(y[b.pushed_cols])
 
 
 def staging_point(model, b, y: np.ndarray, point, normal, distance: float) -> np.ndarray:

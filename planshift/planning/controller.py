@@ -301,7 +301,7 @@ class Controller:
         delta = y[b.pushed_cols] - at_plan
         if not np.any(delta):
             return np.zeros(len(b.pusher_cols))
-        return self.model.map_between(b.pusher, b.pushed).dlower_global(delta)
+        return self.model.map_between(b.pusher, b.pushed).dfollow(delta)
 
     def _hand_route(self, y, goal):
         return route(self.model, y[self.model.groups[0]], goal, obstacles(self.model, y), margin=0.06)

@@ -250,11 +250,11 @@ def _via_points(model, y, chain, g, goal):
         s_label = g[k][0] if k < len(g) else "c0:0"
         point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
         gmap = model.map_between(pusher, pushed)
-        info["pusher_end"] = (point + gmap.dlower_global(total)).tolist()
+        info["pusher_end"] = (point + gmap.dfollow(total)).tolist()
         points[k] = (point, info)
         nxt_goal = point
         # the pusher travels to its via point, then along with everything it pushes (III.11)
-        total = (point - y[b.pusher_cols]) + gmap.dlower_global(total)
+        total = (point - y[b.pusher_cols]) + gmap.dfollow(total)
     via, predicted = [], []
     for k, (pusher, pushed) in enumerate(links):
         point, info = points[k]
@@ -307,7 +307,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
             q = c_n * n_out + l * lat
             miss = 0.0
             if pushed_total is not None and b.pusher == 0:
-                path = hand_reach(model).path_points(q, q + gmap.dlower_global(pushed_total))
+                path = hand_reach(model).path_points(q, q + gmap.dfollow(pushed_total))
                 miss = float(np.max(hand_reach(model).solve_many(path)[1]))
             score = (round(max(miss - HAND_TOL, 0.0), 3), abs(l - c_l))
             if best is None or score < best[0]:
