@@ -33,7 +33,7 @@ from planshift.planning.planner import Plan, plan as make_plan
 STAGING = 0.05
 BACKOFF = 0.06      # how far the hand backs off before it re-plans
 MAX_FUTILE = 4      # recoveries in a row that bring the target no closer, before giving up
-TOUCH_TRAVEL = 0.15  # the hand moves at most this far into a face waiting for the object to move
+TOUCH_TRAVEL = 0.15  # the hand moves at most this far past the via point waiting for the object to move
 
 
 class Controller:
@@ -193,7 +193,7 @@ class Controller:
                 return None
             if outside or (depth is not None and depth > k):  # touched the wrong group, or the wrong face
                 return self._recover(y, "an unplanned transition happened on the way")
-            if self.sub == "touch" and self.touch_travel > TOUCH_TRAVEL:
+            if self.sub == "touch" and self.touch_travel > TOUCH_TRAVEL + self._touch_from:
                 return self._recover(y, "the planned transition did not happen", away=self._touch_n)
         if (self.sub == "target" and len(chain) > 1) or (self.sub in ("route", "touch") and k > 0):
             # pushing: the chain up to the tip must be seen moving; a slow push may go unseen
@@ -273,6 +273,7 @@ class Controller:
                 if not self.ways:
                     self.sub = "touch"
                     self._touch_n = n
+                    self._touch_from = float(np.linalg.norm(ytip - point))  # the staging point's distance
             step = d / max(dist, 1e-12) * min(beta, dist)
             return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors, chain=self.chain).dtheta
         # touch: into the boundary until the next group moves
