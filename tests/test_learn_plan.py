@@ -13,9 +13,10 @@ import pytest
 from conftest import read_header, with_header
 from planshift.planning.controller import rollout
 from planshift.errors import InvalidInputError, ModelFormatError, UnreachableTargetError
-from planshift.learning.protocol import Budget
+from planshift.learning.protocol import Budget, learn
 from planshift.learning.model import Model
 from planshift.planning.planner import plan
+from planshift.world.scene import PAPER_SCENE, parse_scene
 from planshift.world.simulator import World
 
 pytestmark = pytest.mark.slow
@@ -220,4 +221,22 @@ def test_a_box_target_past_the_explored_pushes_is_reached(model):
     p = plan(model, observation=obs.y, joints=obs.theta, target={2: value})
     assert p.reach_extrapolated
     r = rollout(model, target={2: value}, seed=0)
+    assert r["success"], r["reason"]
+
+
+def test_the_end_of_a_rail_is_learned_and_a_target_past_it_refused():
+    """The box's rail ends at 1.2, inside the hand's reach: the frontier pushes of learning step 6
+    find the hand blocked there, and a target past it is refused as infeasible — a target short
+    of it is still reached (issue 12)."""
+    data = json.loads(json.dumps(PAPER_SCENE))
+    data["objects"][0]["rail"]["limits"] = [0.3, 1.2]
+    scene = parse_scene(data)
+    m = learn(scene, seed=0)
+    stop = m.reach.stop(1, +1)
+    assert stop is not None and abs(stop - 1.2) < 0.02, m.reach.stops
+    obs = World(scene).reset(seed=0)
+    with pytest.raises(UnreachableTargetError, match="seen stopped") as err:
+        plan(m, observation=obs.y, joints=obs.theta, target={2: 1.3})
+    assert err.value.kind == "infeasible"
+    r = rollout(m, target={2: 1.15}, seed=0)
     assert r["success"], r["reason"]

@@ -160,3 +160,40 @@ def test_a_still_object_is_not_seen_moving_and_the_filter_averages_the_noise():
     assert abs(est[0] - 1.15) < 0.01
     exact = TargetFilter([0.0], [0.3])
     assert exact.update([0.31])[0] == 0.31
+
+
+# -- direct pushes beside the chain ------------------------------------------------------------
+def _push_stream(direct: bool, sigma: float = 0.002, seed: int = 0) -> ModeDiscovery:
+    """Hand [0, 1] pushes a box [2] that pushes a disc [3]; later the hand pushes the disc with
+    the box still (``direct``), or pushes box and disc on by 8 mm a step — under the noise
+    threshold, so some steps show the disc moving and not the box."""
+    rng = np.random.default_rng(seed)
+    md = ModeDiscovery(noise_sigma=sigma, warmup=60)
+    y = np.array([0.0, 0.0, 1.0, 2.0])
+    for ep in range(60):
+        for k in range(40):
+            ang = rng.uniform(0, 2 * np.pi)
+            step = np.r_[0.03 * np.cos(ang), 0.03 * np.sin(ang), 0.0, 0.0]
+            if 10 <= k < 30:
+                if ep % 4 == 1:
+                    step = np.array([0.02, 0.0, 0.02, 0.0])
+                elif ep % 4 == 2:
+                    step = np.array([0.02, 0.0, 0.02, 0.02])
+                elif ep % 4 == 3 and ep > 20:
+                    step = np.array([0.02, 0.0, 0.0, 0.02]) if direct else np.array([0.02, 0.0, 0.008, 0.008])
+            y = y + step
+            md.observe(y + rng.normal(0, sigma, 4), new_episode=k == 0)
+    assert md.groups_ == [[0, 1], [2], [3]] and md.pushers_ == [None, 0, 1]
+    return md
+
+
+def test_a_direct_push_beside_the_chain_is_a_link_and_a_hidden_push_through_it_is_not():
+    from planshift.learning.links import direct_links
+
+    md = _push_stream(direct=True)
+    links = direct_links(md)
+    assert [(q, h) for q, h, _ in links] == [(0, 2)]
+    assert md.mode_groups_[links[0][2]] == [0, 2]
+    hidden = _push_stream(direct=False)
+    assert [0, 2] in hidden.mode_groups_  # the set against the chain is there ...
+    assert direct_links(hidden) == []      # ... but the box moved as far as the disc: not a link

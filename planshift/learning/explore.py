@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.planning.approach import obstacles, route, staging_point
+from planshift.planning.approach import object_polygon, obstacles, route, staging_point
 from planshift.errors import PlanshiftError
 from planshift.mapping.chain import ChainMotion
 
@@ -101,7 +101,8 @@ class Explorer:
         u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
         straight = np.array([abs(float(ui @ -b.push_normal(gmap, dv))) for ui, dv in zip(u, b.contact_dv)])
         # Coverage by design: step 3 alternates the push direction from episode to episode
-        # (both faces, so the reach region extends both ways) and flips it when a push
+        # (both faces, so the reach region extends both ways; a face never pushed is tried
+        # where the object's extent puts it) and flips it when a push
         # started moving a further object; step 5 pushes toward where the next object was
         # seen to start moving, so the deeper mode is explored as far as the arm reaches.
         toward = self._toward_next(h, y) if deepest else 0.0
@@ -109,10 +110,17 @@ class Explorer:
         idx = np.flatnonzero((signs == want) & (straight > 0.9))
         if not len(idx):
             idx = np.flatnonzero(signs == want)
+        unseen_face = not len(idx) and len(seen[0]) == 2
         if not len(idx):
             idx = np.arange(len(seen))
         i = int(idx[self.rng.integers(len(idx))])
         p, sign = seen[i], float(signs[i]) or 1.0
+        if unseen_face:
+            # never pushed this way: try the face opposite the seen one, where the object's
+            # extent (how far behind the seen face the hand moved freely) puts it
+            follow = gmap.follow_[:, 0] / np.linalg.norm(gmap.follow_[:, 0])
+            depth = float(np.ptp(object_polygon(m, b, y) @ follow))
+            p, sign = p + sign * depth * follow, -sign
         n = b.push_normal(gmap, np.array([sign]))
         if len(p) == 2:  # try new contacts beside the known ones: heights become diverse
             p = p + self.rng.uniform(-LATERAL, LATERAL) * np.array([-n[1], n[0]])

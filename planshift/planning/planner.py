@@ -302,18 +302,26 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         c_l = 0.5 * (lo + hi)
         # "inside the reachable region" (DESIGN 10): where the pusher ends after the whole
         # push must be a place it has reached; among those, the face's middle
-        best = None
-        for l in np.linspace(lo, hi, 9):
-            q = c_n * n_out + l * lat
-            miss = 0.0
-            if pushed_total is not None and b.pusher == 0:
-                path = hand_reach(model).path_points(q, q + gmap.dfollow(pushed_total))
-                miss = float(np.max(hand_reach(model).solve_many(path)[1]))
-            score = (round(max(miss - HAND_TOL, 0.0), 3), abs(l - c_l))
-            if best is None or score < best[0]:
-                best = (score, q, miss)
-        p0 = best[1]
-        info_reach = best[2]
+        # candidates from the middle out: the first one whose whole push the hand can follow
+        # is the best; if none can, the one that misses least
+        lats = sorted(np.linspace(lo, hi, 9), key=lambda v: abs(v - c_l))
+        qs = [c_n * n_out + v * lat for v in lats]
+        best = (qs[0], 0.0)
+        if pushed_total is not None and b.pusher == 0:
+            hr = hand_reach(model)
+            shift = gmap.dfollow(pushed_total)
+            ends = hr.solve_many(np.array([q + shift for q in qs]))[1]  # the path's end first: cheap
+            best = (qs[int(np.argmin(ends))], float(np.min(ends)))
+            for q, end in zip(qs, ends):
+                if end > HAND_TOL:
+                    continue
+                miss = float(np.max(hr.solve_many(hr.path_points(q, q + shift, spacing=0.05))[1]))
+                if miss <= HAND_TOL:
+                    best = (q, miss)
+                    break
+                if best[1] > HAND_TOL and miss < best[1]:
+                    best = (q, miss)
+        p0, info_reach = best
     else:
         p0 = np.median(cand, axis=0)
         info_reach = 0.0
