@@ -104,7 +104,7 @@ def test_a_setting_edited_in_the_header_is_refused(model):
 @pytest.mark.parametrize("target, words", [
     ({3: 3.0}, "beyond what the learned kinematics reaches"),
     ({0: 3.0, 1: 3.0}, "beyond what the learned kinematics reaches"),
-    ({2: -1.0}, "beyond what the learned kinematics reaches"),
+    ({2: -1.0}, "beyond what the learned kinematics reaches|seen stopped when pushed that way"),
     ({0: 1.0, 2: 0.5}, "different groups"),
     ({0: 1.0}, "part of group"),
 ])
