@@ -159,54 +159,52 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
     data = disc.all_data()
     ok = np.all(np.isfinite(data["theta"]), axis=1)  # the hand is a function of θ in every mode
     kin = Kinematics().fit(data["theta"][ok], data["y"][ok][:, hand])
+    # the links: each group's pusher in the chain, and the direct pushes beside it
+    # (planshift.learning.links); a link's data are those of every chain it can end
+    direct = [(q, h) for q, h, _ in direct_links(disc)]
+    pairs = [(int(disc.pushers_[h]), h) for h in range(1, len(groups))
+             if disc.pushers_[h] is not None and disc.pushers_[h] >= 0] + direct
+    skeleton = Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps={},
+                     boundaries={}, reach=ReachDatabase(radius={}), links={k: None for k in direct})
+    lab = data["mode"]
     maps: dict[int, GroupMap] = {}
-    for h in range(1, len(groups)):
-        p = disc.pushers_[h]
-        mode = disc.tip_mode(h)
-        if p is None or p < 0 or mode is None:
-            continue
-        md = disc.mode_data(mode)
-        if len(md["y"]) < 5:
-            continue
-        maps[h] = GroupMap().fit_steps(md["y_prev"][:, groups[p]], md["y"][:, groups[p]],
-                                       md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
-    # direct pushes beside the chain (planshift.learning.links): a mapping from their own mode
     links: dict[tuple[int, int], GroupMap] = {}
-    link_modes = {}
-    for q, h, mode in direct_links(disc):
-        md = disc.mode_data(mode)
-        links[(q, h)] = GroupMap().fit_steps(md["y_prev"][:, groups[q]], md["y"][:, groups[q]],
-                                             md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
-        link_modes[(q, h)] = mode
     boundaries = dict(prev.boundaries) if prev is not None else {}
-    if refit_boundaries:
-        todo = []
-        for (lo, up), bd in disc.B_.items():
-            if bd.n_upper < 5 or bd.n_lower < 5 or bd.pushed not in maps:
-                continue
-            # the boundary of the chain: pusher at the tip → pushed at the tip.  Other pairs of
-            # neighbouring modes (e.g. {hand, disc} → {hand, box, disc}, the box joining a
-            # push it is not part of) would overwrite it with the wrong data
-            if lo != disc.tip_mode(bd.pusher) or up != disc.tip_mode(bd.pushed):
-                continue
-            todo.append((lo, up, bd.pusher, bd.pushed, bd.x, bd.d))
-        lab = data["mode"]
-        for (q, h), up in link_modes.items():  # B_ij of a direct link, from the stored steps (III.6)
-            lo = disc.tip_mode(q)
-            sel = (lab == lo) | (lab == up)
-            d = np.where(lab[sel] == lo, 1, -1)
-            if lo is not None and np.count_nonzero(d > 0) >= 5 and np.count_nonzero(d < 0) >= 5:
-                todo.append((lo, up, q, h, data["y"][sel][:, groups[q] + groups[h]], d))
-        for lo, up, pusher, pushed, x, d in todo:
-            if refit_boundaries == "new" and (pusher, pushed) in boundaries:
-                continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
-            boundaries[(pusher, pushed)] = _fit_boundary(disc, settings, seed, lo, up, pusher, pushed, x, d)
+    for p, h in pairs:
+        # (lower, upper) modes: p at the tip of one of its chains, then that chain pushing h
+        ctx = [(disc.mode_of_groups(c), disc.mode_of_groups(c + [h])) for c in skeleton.chains(p)]
+        ctx = [(lo, up) for lo, up in ctx if lo is not None and up is not None]
+        if not ctx:
+            continue
+        ups = np.isin(lab, [up for _, up in ctx])
+        if np.count_nonzero(ups) < 5:
+            continue
+        gm = GroupMap().fit_steps(data["y_prev"][ups][:, groups[p]], data["y"][ups][:, groups[p]],
+                                  data["y_prev"][ups][:, groups[h]], data["y"][ups][:, groups[h]])
+        if (p, h) in direct:
+            links[(p, h)] = gm
+        else:
+            maps[h] = gm
+        if not refit_boundaries or (refit_boundaries == "new" and (p, h) in boundaries):
+            continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
+        lows = np.isin(lab, [lo for lo, _ in ctx])
+        sel = lows | ups
+        d = np.where(lows[sel], 1, -1)
+        if np.count_nonzero(d > 0) < 5 or np.count_nonzero(d < 0) < 5:
+            continue
+        x = data["y"][sel][:, groups[p] + groups[h]]
+        boundaries[(p, h)] = _fit_boundary(disc, settings, seed, ctx[0], p, h, x, d,
+                                           (data["y_prev"][ups], data["y"][ups]))
     return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps, links=links,
                  boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}))
 
 
-def _fit_boundary(disc, settings, seed, lo, up, pusher, pushed, x, d) -> Boundary:
-    """The SVM, the contacts and the curves of one boundary B_ij (III.6–III.9, III-E)."""
+def _fit_boundary(disc, settings, seed, modes, pusher, pushed, x, d, contacts) -> Boundary:
+    """The SVM, the contacts and the curves of one boundary B_ij (III.6–III.9, III-E).
+
+    ``modes`` is the (lower, upper) pair of the link's own chain; ``x``, ``d`` and ``contacts``
+    (y_prev, y of the upper modes' steps) pool every chain the link can end.
+    """
     groups = disc.groups_
     # The planner and mode keeping use F's shape near the contacts, which
     # held-out accuracy does not measure: with the SVM's faster defaults
@@ -215,11 +213,10 @@ def _fit_boundary(disc, settings, seed, lo, up, pusher, pushed, x, d) -> Boundar
     # (bench/README.md), so learning keeps the validated working sets.
     svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS, near_fraction=0.0).fit(x, d)
     F = svm.decision_function(x)
-    b = Boundary(lower=lo, upper=up, pusher=pusher, pushed=pushed,
+    b = Boundary(lower=modes[0], upper=modes[1], pusher=pusher, pushed=pushed,
                  pusher_cols=list(groups[pusher]), pushed_cols=list(groups[pushed]), svm=svm,
                  f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
-    md = disc.mode_data(up)
-    b.set_contacts(md["y_prev"], md["y"])
+    b.set_contacts(*contacts)
     b.fit_curves(x, d, n_nodes=settings.n_nodes)
     return b
 
