@@ -121,7 +121,7 @@ def test_an_object_moved_past_its_target_makes_the_replan_refuse(paper_model):
     ctl, r, obs = drive(paper_model, world, obs, p, disturb=disturb)
     assert moved, "the disc never moved"
     assert not r["success"]
-    assert r["reason"].startswith("re-plan refused: no push in the needed direction was ever observed"), r["reason"]
+    assert r["reason"].startswith("re-plan refused: target y[3] = 1.700 lies behind where pushing can take group 2"), r["reason"]
     assert r["replans"] == ctl.replans == 1  # the one that was refused
     assert obs.y_true[DISC] > 1.7 + 0.05  # left past the target: nothing was tried that cannot work
 
@@ -173,7 +173,7 @@ def test_no_push_in_the_needed_direction_is_refused(paper_model, start):
     lowest = min(float(pts.min()) for _, pts in m.reach.cells_of(tau))
     target = lowest - 0.5 * m.reach.radius[2]
     assert target < start.y[DISC]
-    with pytest.raises(UnreachableTargetError, match="no push in the needed direction was ever observed"):
+    with pytest.raises(UnreachableTargetError, match="behind where pushing can take"):
         plan(m, observation=start.y, joints=start.theta, target={DISC: target})
 
 
@@ -184,7 +184,7 @@ def test_the_box_pushed_only_one_way_refuses_the_other(paper_model, start):
     right = b.contact_dv[:, 0] > 0
     assert 0 < right.sum() < len(right)
     b.contact_x, b.contact_du, b.contact_dv = b.contact_x[right], b.contact_du[right], b.contact_dv[right]
-    with pytest.raises(UnreachableTargetError, match="no push in the needed direction was ever observed"):
+    with pytest.raises(UnreachableTargetError, match="behind where pushing can take"):
         plan(m, observation=start.y, joints=start.theta, target=TASK2)
     plan(m, observation=start.y, joints=start.theta, target={BOX: 1.0})  # to the right: still planned
 
@@ -201,6 +201,8 @@ def test_targets_just_past_the_reachable_region_are_planned_through_the_chain(pa
     assert inside.mode_sequence == [m.mode_groups(t) for t in tau] and not inside.reach_extrapolated
     outside = plan(m, observation=start.y, joints=start.theta, target={index: edge + 1e-3})
     assert outside.reach_extrapolated and outside.mode_sequence == inside.mode_sequence
+    # far past it, but inside its rail (the rail's end is a refusal of its own): the hand cannot follow
+    far = min(edge + 1.0, m.scene.objects[group - 1].rail.limits[1] - 0.01)
     with pytest.raises(UnreachableTargetError, match="beyond what the learned kinematics reaches") as err:
-        plan(m, observation=start.y, joints=start.theta, target={index: edge + 1.0})
+        plan(m, observation=start.y, joints=start.theta, target={index: far})
     assert err.value.kind == "infeasible"

@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import planshift
 from planshift.errors import InvalidInputError
@@ -21,7 +22,7 @@ from planshift.world.scene import Box, parse_scene
 from planshift.world.simulator import World
 
 FAST_SEEDS = list(range(9))   # every (joints, objects) pair once
-MANY_SEEDS = list(range(60))
+MANY_SEEDS = list(range(40))  # every scene bench/generalisation.py runs by default
 
 
 def _ends(o):
@@ -48,13 +49,12 @@ class _TrueReach:
         self.base = np.array(scene.arm.base)
         self.scene = scene
         self.thetas = np.random.default_rng(seed).uniform(self.lo, self.hi, size=(40_000, len(self.lo)))
-        self.hands = forward(scene, self.thetas)
+        self.tree = cKDTree(forward(scene, self.thetas))
 
     def residual(self, points) -> float:
         """The least residual over the points (0: one of them is reached)."""
         p = np.asarray(points, float).reshape(-1, 2)
-        d = np.linalg.norm(self.hands[None, :, :] - p[:, None, :], axis=2)
-        near = np.argsort(d, axis=1)[:, :3]
+        near = self.tree.query(p, k=3)[1]
         goal = np.repeat(p, 3, axis=0)
         th = self.thetas[near.ravel()].copy()
         for _ in range(300):
@@ -200,3 +200,14 @@ def test_babbling_a_family_scene_pushes_the_first_object_about_as_often_as_on_th
         s = random_scene(seed)
         count = moved(s, s.observation_labels().index("object1.q"))
         assert count >= paper / 3, f"scene {seed}: object1 moved in {count} steps, the paper's box in {paper}"
+
+
+def test_the_checks_reject_a_scene_whose_first_object_is_out_of_reach():
+    """The independent checks above do fail on a scene that breaks a promise."""
+    data = random_scene(0).model_dump()
+    obj = data["objects"][0]
+    shift = sum(data["arm"]["links"])  # past anything the arm reaches
+    obj["initial"] = [v + shift for v in obj["initial"]] if isinstance(obj["initial"], list) else obj["initial"] + shift
+    obj["rail"]["limits"] = [v + shift for v in obj["rail"]["limits"]]
+    with pytest.raises(AssertionError, match="cannot push object1"):
+        _check_scene(parse_scene(data))

@@ -102,9 +102,9 @@ def test_a_setting_edited_in_the_header_is_refused(model):
 
 
 @pytest.mark.parametrize("target, words", [
-    ({3: 3.0}, "beyond what the learned kinematics reaches"),
-    ({0: 3.0, 1: 3.0}, "beyond what the learned kinematics reaches"),
-    ({2: -1.0}, "beyond what the learned kinematics reaches|seen stopped when pushed that way"),
+    ({3: 3.0}, r"y\[3\] = 3.000 is beyond the end of object2's rail"),  # the reasons give values (issue 15)
+    ({0: 3.0, 1: 3.0}, r"\(y\[0\], y\[1\]\) = \(3.000, 3.000\) is .* beyond what the learned kinematics of group 0 \(the robot\)"),
+    ({2: -1.0}, r"y\[2\] = -1.000 is beyond the end of object1's rail"),
     ({0: 1.0, 2: 0.5}, "different groups"),
     ({0: 1.0}, "part of group"),
 ])
@@ -176,6 +176,32 @@ def test_cli_learn_inspect_plan_run(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("target", [{0: 1.3, 1: 0.6}, {2: 0.5}])
+def test_controller_continues_exactly_from_its_stored_state(model, target):
+    """The service stores Controller.to_state() as JSON after every step so that any replica takes the next
+    one: a controller rebuilt from it at *every* step must move exactly as one that was never rebuilt."""
+    from planshift.planning.controller import Controller
+    from planshift.planning.planner import Plan
+
+    world_a, world_b = World(model.scene), World(model.scene)
+    obs_a, obs_b = world_a.reset(seed=0), world_b.reset(seed=0)
+    p = plan(model, observation=obs_a.y, joints=obs_a.theta, target=target)
+    stored = json.loads(json.dumps(p.to_dict(), default=lambda v: v.tolist()))
+    one = Controller(model, p)
+    state = None
+    for _ in range(700):
+        a = one.step(obs_a.y, obs_a.theta)
+        ctl = Controller(model, Plan.from_dict(stored)) if state is None else \
+            Controller.from_state(model, Plan.from_dict(stored), state)
+        b = ctl.step(obs_b.y, obs_b.theta)
+        state = json.loads(json.dumps(ctl.to_state(), allow_nan=False))  # what the database holds
+        assert a == b
+        if a["done"]:
+            break
+        obs_a, obs_b = world_a.step(a["dtheta"]), world_b.step(b["dtheta"])
+    assert a["done"] and one.steps == ctl.steps and one.replans == ctl.replans
+
+
 # -- reach beyond the exploration data (issue 12, DESIGN 12) ------------------------------------
 def _hand_points(model):
     return np.vstack([pts for _, pts in model.reach.cells_of((model.tip_mode(0),))])
@@ -224,19 +250,20 @@ def test_a_box_target_past_the_explored_pushes_is_reached(model):
     assert r["success"], r["reason"]
 
 
-def test_the_end_of_a_rail_is_learned_and_a_target_past_it_refused():
-    """The box's rail ends at 1.2, inside the hand's reach: the frontier pushes of learning step 6
-    find the hand blocked there, and a target past it is refused as infeasible — a target short
-    of it is still reached (issue 12)."""
+def test_where_a_push_is_blocked_is_learned_and_a_target_past_it_refused():
+    """The disc's rail ends at 1.8, so the box, pushing it, can go no further right than 1.5 —
+    inside the box's own rail and the hand's reach.  The frontier pushes of learning step 6 find
+    the hand blocked there, and a box target past it is refused as infeasible; a target short of
+    it is still reached (issue 12)."""
     data = json.loads(json.dumps(PAPER_SCENE))
-    data["objects"][0]["rail"]["limits"] = [0.3, 1.2]
+    data["objects"][1]["rail"]["limits"] = [1.0, 1.8]
     scene = parse_scene(data)
     m = learn(scene, seed=0)
     stop = m.reach.stop(1, +1)
-    assert stop is not None and abs(stop - 1.2) < 0.02, m.reach.stops
+    assert stop is not None and abs(stop - 1.5) < 0.02, m.reach.stops
     obs = World(scene).reset(seed=0)
     with pytest.raises(UnreachableTargetError, match="seen stopped") as err:
-        plan(m, observation=obs.y, joints=obs.theta, target={2: 1.3})
+        plan(m, observation=obs.y, joints=obs.theta, target={2: 1.56})
     assert err.value.kind == "infeasible"
-    r = rollout(m, target={2: 1.15}, seed=0)
+    r = rollout(m, target={2: 1.45}, seed=0)
     assert r["success"], r["reason"]

@@ -115,6 +115,73 @@ class Controller:
             return float(max(abs(y[i] - v) for i, v in self.plan.target.items()))
         return float(np.max(np.abs(self._filter.x - self._goal)))
 
+    # -- state, to continue elsewhere ----------------------------------------------------------------
+    def to_state(self) -> dict:
+        """Everything that changes while stepping, as JSON-safe values (floats kept exactly).
+
+        With the model and the plan it started from, :meth:`from_state` rebuilds a controller whose
+        next steps are exactly this one's: the service stores it after every step, so that any
+        replica can take the next one.
+        """
+        def arr(v):
+            return None if v is None else [float(x) for x in np.ravel(v)]
+
+        def num(v):
+            return None if v is None or not np.isfinite(v) else float(v)
+
+        f = self._filter
+        return {
+            "plan": _plain(self.plan.to_dict()) if self.replans > 0 else None,
+            "steps": self.steps, "replans": self.replans, "modes_seen": self.modes_seen,
+            "k": self.k, "sub": self.sub,
+            "ways": None if self.ways is None else [arr(w) for w in self.ways],
+            "anchors": [[int(g), arr(a), arr(b)] for g, (a, b) in self.anchors.items()],
+            "best": num(self.best), "since": self.since, "unseen": self.unseen,
+            "touch_travel": float(self.touch_travel), "touch_from": num(getattr(self, "_touch_from", None)),
+            "touch_n": arr(getattr(self, "_touch_n", None)), "back": getattr(self, "_back", 0),
+            "why": getattr(self, "_why", None),
+            "monitor": {"prev": arr(self.monitor._prev), "rest": [[float(v) for v in r] for r in self.monitor._rest]},
+            "filter": None if f is None else {"x": arr(f.x), "p": arr(f.p)},
+            "cmd": arr(self._cmd), "hand_prev": arr(self._hand_prev),
+            "futile": self._futile, "best_error": num(self._best_error),
+        }
+
+    @classmethod
+    def from_state(cls, model, plan: Plan, state: dict, **kwargs) -> "Controller":
+        """The controller :meth:`to_state` described; ``plan`` is the one it was first made with."""
+        def arr(v):
+            return None if v is None else np.asarray(v, float)
+
+        start = Plan.from_dict(state["plan"]) if state.get("plan") else plan
+        ctl = cls(model, start, **kwargs)
+        ctl.steps, ctl.replans = int(state["steps"]), int(state["replans"])
+        ctl.modes_seen = [list(m) for m in state["modes_seen"]]
+        ctl.k, ctl.sub = int(state["k"]), str(state["sub"])
+        ctl.ways = None if state["ways"] is None else [arr(w) for w in state["ways"]]
+        ctl.anchors = {int(g): (arr(a), arr(b)) for g, a, b in state["anchors"]}
+        ctl.best = np.inf if state["best"] is None else float(state["best"])
+        ctl.since, ctl.unseen = int(state["since"]), int(state["unseen"])
+        ctl.touch_travel = float(state["touch_travel"])
+        if state.get("touch_from") is not None:
+            ctl._touch_from = float(state["touch_from"])
+        if state.get("touch_n") is not None:
+            ctl._touch_n = arr(state["touch_n"])
+        ctl._back = int(state.get("back", 0))
+        if state.get("why") is not None:
+            ctl._why = str(state["why"])
+        mon = state["monitor"]
+        ctl.monitor._prev = arr(mon["prev"])
+        ctl.monitor._rest = [list(map(float, r)) for r in mon["rest"]]
+        if state["filter"] is not None:
+            idx = model.groups[ctl.plan.group]
+            ctl._goal = np.array([ctl.plan.target[i] for i in idx])
+            ctl._filter = TargetFilter(model.discovery.noise_[idx], state["filter"]["x"])
+            ctl._filter.p = arr(state["filter"]["p"])
+        ctl._cmd, ctl._hand_prev = arr(state["cmd"]), arr(state["hand_prev"])
+        ctl._futile = int(state["futile"])
+        ctl._best_error = np.inf if state["best_error"] is None else float(state["best_error"])
+        return ctl
+
     # -- one step ------------------------------------------------------------------------------
     def step(self, observation, joints) -> dict:
         m = self.model
@@ -312,7 +379,10 @@ def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> di
     """Plan and execute in the DART world from the scene's initial state drawn with ``seed``.
 
     Returns the result of ``planshift run``: success, final_error, steps, mode_sequence,
-    replans, the plan, and the trajectory of observations.
+    replans, the plan, the trajectory of (true) observations, and per step the joint angles
+    (``joint_trajectory``) and the mode the controller classified (``mode_trajectory``: the
+    groups that moved into that step, None for the start and still steps) — what the HTML replay
+    (:func:`planshift.figures.replay.replay_html`) animates.
 
     Raises
     ------
@@ -326,14 +396,19 @@ def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> di
     ctl = Controller(model, p, max_steps=max_steps)
     perm = np.array(world.scene.observation.permutation or list(range(world.scene.n_observations)))
     traj = [obs.y_true[perm].tolist()]
+    joints = [obs.theta.tolist()]
+    modes: list = [None]
     result = None
     while True:
         r = ctl.step(obs.y, obs.theta)
+        if len(modes) < len(traj):  # the mode of the step that led to the current observation
+            modes.append(r.get("mode"))
         if r["done"]:
             result = r
             break
         obs = world.step(r["dtheta"])
         traj.append(obs.y_true[perm].tolist())
+        joints.append(obs.theta.tolist())
     y_true = obs.y_true[perm]
     err = float(max(abs(y_true[i] - v) for i, v in ctl.plan.target.items()))
     return {
@@ -346,4 +421,17 @@ def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> di
         "reason": result.get("reason"),
         "plan": p.to_dict(),
         "trajectory": traj,
+        "joint_trajectory": joints,
+        "mode_trajectory": modes,
     }
+
+
+def _plain(v):
+    """``v`` with numpy arrays and scalars as lists and Python numbers, tuples as lists."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if hasattr(v, "tolist"):
+        return _plain(v.tolist())
+    return v

@@ -51,9 +51,24 @@ class Plan:
     predicted: list[dict]
     reach_relaxed: bool = False
     reach_distance: float | None = 0.0
+    timings_ms: dict = field(default_factory=dict)
+    bin_width: float = 0.1
     reach_extrapolated: bool = False
     chain: list[int] = field(default_factory=list)  # the groups pushed along, hand first
-    timings_ms: dict = field(default_factory=dict)
+
+    def g_explained(self) -> list[dict]:
+        """g† spelt out, one entry per transition: the boundary, the curve component and node of
+        the contact (ℓ_s), and the bin of the pushed group's value (ℓ_y) with the values it covers."""
+        out = []
+        w = self.bin_width
+        for k, (s_lab, y_lab) in enumerate(self.g):
+            comp, _, node = str(s_lab).partition(":")
+            idx = [int(i) for i in str(y_lab).split(";")]
+            out.append({"boundary": self.via_points[k]["boundary"] if k < len(self.via_points) else None,
+                        "curve_component": int(comp.lstrip("c") or 0), "curve_node": int(node or 0),
+                        "pushed_bin": str(y_lab),
+                        "pushed_values": [[round((i - 0.5) * w, 6), round((i + 0.5) * w, 6)] for i in idx]})
+        return out
 
     def to_dict(self) -> dict:
         return {
@@ -63,6 +78,7 @@ class Plan:
             "target_mode": self.target_mode,
             "transition_sequence": list(self.tau),
             "g": [list(s) for s in self.g],
+            "g_explained": self.g_explained(),
             "mode_sequence": self.mode_sequence,
             "via_points": self.via_points,
             "predicted": self.predicted,
@@ -71,6 +87,29 @@ class Plan:
             "reach_extrapolated": self.reach_extrapolated,
             "chain": list(self.chain),
         }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Plan":
+        """The plan :meth:`to_dict` (or its JSON) describes; what a stored plan is stepped from.
+
+        Raises
+        ------
+        InvalidInputError : ``d`` is not a feasible plan's dictionary.
+        """
+        def tuples(v):
+            return tuple(tuples(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+        try:
+            return cls(target={int(k): float(v) for k, v in d["target"].items()}, group=int(d["group"]),
+                       target_mode=int(d["target_mode"]), tau=tuple(int(t) for t in d["transition_sequence"]),
+                       g=tuples(d["g"]), mode_sequence=[list(m) for m in d["mode_sequence"]],
+                       via_points=[dict(v) for v in d["via_points"]], predicted=list(d["predicted"]),
+                       reach_relaxed=bool(d.get("reach_relaxed", False)),
+                       reach_distance=None if d.get("reach_distance") is None else float(d["reach_distance"]),
+                       reach_extrapolated=bool(d.get("reach_extrapolated", False)),
+                       chain=[int(c) for c in d.get("chain", [])])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InvalidInputError(f"not a plan's dictionary ({type(exc).__name__}: {exc})") from None
 
 
 def parse_target(target, n_obs: int) -> dict[int, float]:
@@ -110,14 +149,23 @@ def plan(model, *, observation, joints, target) -> Plan:
     owners = {model.group_of(i) for i in idx}
     if None in owners:
         never = [i for i in idx if model.group_of(i) is None]
-        raise UnreachableTargetError(f"observation variable(s) {never} never moved during learning, so nothing "
-                                     "is known to move them: learn with a larger budget", kind="unexplored")
+        raise UnreachableTargetError(f"{_names(never)} never moved during learning, so nothing is known to move "
+                                     + ("it" if len(never) == 1 else "them") + ": learn with a larger budget",
+                                     kind="unexplored")
     if len(owners) != 1:
-        raise UnreachableTargetError(f"indices {idx} belong to different groups {sorted(owners)}; a target must be one group")
+        raise UnreachableTargetError(f"{_names(idx)} belong to different groups ({', '.join(map(str, sorted(owners)))}); "
+                                     "a target must be one group")
     group = owners.pop()
     if sorted(model.groups[group]) != idx:
-        raise UnreachableTargetError(f"indices {idx} are only part of group {model.groups[group]}; give a value for each of its variables")
+        raise UnreachableTargetError(f"{_names(idx)} {'is' if len(idx) == 1 else 'are'} only part of group {group} "
+                                     f"({_names(model.groups[group])}); give a value for each of its variables")
     goal = np.array([tgt[i] for i in model.groups[group]])
+    what = _target_text(model.groups[group], goal)
+    for c, v in zip(model.groups[group], goal):  # the scene's rails are input, like the arm's lengths
+        rail = _rail_of(model.scene, c)
+        if rail is not None and not rail[1] <= v <= rail[2]:
+            raise UnreachableTargetError(f"target {what} is beyond the end of {rail[0]}'s rail, which runs from "
+                                         f"{rail[1]:g} to {rail[2]:g}: nothing can move it there")
     _check_stop(model, group, y[model.groups[group]], goal)
     # the discovery's chain, or one through a direct push (planshift.learning.links), shortest first
     errors = []
@@ -154,14 +202,14 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
     if len(chain) == 1:  # the hand: reach from the learned kinematics (DESIGN 12)
         inside = inside_object(model, y, goal)
         if inside is not None:
-            raise UnreachableTargetError(f"target {_fmt(goal)} for the hand lies inside group {inside} "
-                                         "at its present position")
+            raise UnreachableTargetError(f"target {_target_text(model.groups[group], goal)} for the hand lies "
+                                         f"inside group {inside} at its present position")
         if best is None:
             miss = hand_reach(model).residual(goal)
             if miss > HAND_TOL:
                 raise UnreachableTargetError(
-                    f"target {_fmt(goal)} for the hand is {miss:.3g} beyond what the learned kinematics "
-                    "reaches over the observed joint range")
+                    f"target {_target_text(model.groups[group], goal)} is {miss:.3g} beyond what the learned "
+                    "kinematics of group 0 (the robot) reaches over the observed joint range")
     t1 = time.perf_counter()
     g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
     via, predicted = _via_points(model, y, chain, g, goal)
@@ -175,7 +223,7 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
         miss = float(via[0].get("end_outside_reach", 0.0))
         if miss > HAND_TOL:
             raise UnreachableTargetError(
-                f"target {_fmt(goal)} for group {group} needs the hand {miss:.3g} beyond what the learned "
+                f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
                 "kinematics reaches over the observed joint range, pushing along the chain")
     t2 = time.perf_counter()
     if best is not None:
@@ -203,9 +251,9 @@ def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing
     stop = model.reach.stop(group, sign)
     if stop is not None and sign * (float(goal[0]) - stop) > STOP_TOL:
         if pushing is None:
-            msg = f"target {_fmt(goal)} for group {group} lies past {stop:.3g}"
+            msg = f"target {_target_text(model.groups[group], goal)} lies past {stop:.3f}"
         else:
-            msg = f"moving group {pushing} there needs group {group} at {_fmt(goal)}, past {stop:.3g}"
+            msg = f"moving group {pushing} there needs group {group} at {float(goal[0]):.3f}, past {stop:.3f}"
         raise UnreachableTargetError(f"{msg}, where group {group} was seen stopped when pushed that way "
                                      "(the end of its travel)")
 
@@ -228,6 +276,33 @@ def _fmt(v) -> str:
     return "[" + ", ".join(f"{x:.3g}" for x in np.ravel(v)) + "]"
 
 
+def _names(idx) -> str:
+    """Observation indices as people read them: ``y[3]``, ``y[0] and y[1]``."""
+    names = [f"y[{int(i)}]" for i in idx]
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def _target_text(cols, goal) -> str:
+    """``y[3] = 3.000`` or ``(y[0], y[1]) = (3.000, 3.000)``: a value, never a bare list."""
+    if len(cols) == 1:
+        return f"y[{cols[0]}] = {float(goal[0]):.3f}"
+    return "(" + ", ".join(f"y[{c}]" for c in cols) + ") = (" + ", ".join(f"{float(v):.3f}" for v in goal) + ")"
+
+
+def _rail_of(scene, col: int):
+    """(object name, lo, hi) of the rail whose position is observed at ``col``, or None.
+
+    The scene states its rails' limits (they are input, like the arm's lengths); the learner never
+    uses them, but a target beyond one is impossible whatever was learned, and the reason says so.
+    """
+    label = scene.observation_labels()[col]
+    name, _, var = label.partition(".")
+    for obj in scene.objects:
+        if obj.name == name and var == "q":
+            return obj.name, float(obj.rail.limits[0]), float(obj.rail.limits[1])
+    return None
+
+
 def _via_points(model, y, chain, g, goal):
     """Via points from the top of the chain down (Alg. II (b), our choice of face).
 
@@ -248,7 +323,16 @@ def _via_points(model, y, chain, g, goal):
                                          "learn with a larger budget", kind="unexplored")
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
-        point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
+        try:
+            point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
+        except UnreachableTargetError as exc:
+            if k != len(links) - 1 or exc.kind != "unexplored" or len(b.pushed_cols) != 1:
+                raise
+            way = "down" if want[0] > 0 else "up"
+            raise UnreachableTargetError(
+                f"target {_target_text(b.pushed_cols, goal)} lies behind where pushing can take group {pushed}: "
+                f"it was only ever pushed {way} from where it is ({float(y[b.pushed_cols][0]):.3f}): "
+                "learn with a larger budget", kind="unexplored") from None
         gmap = model.map_between(pusher, pushed)
         info["pusher_end"] = (point + gmap.dfollow(total)).tolist()
         points[k] = (point, info)
