@@ -84,16 +84,23 @@ class FrontierExplorer:
         self.stops: list[tuple[int, float, float]] = []  # (group, direction, value)
         self.log: list[dict] = []  # one entry per push tried (for people, not the model)
 
-    def run(self, steps_per_push: int) -> dict:
-        """One push per object group and direction, each from a reset; returns statistics."""
+    def run(self, steps_per_push: int, progress=None) -> dict:
+        """One push per object group and direction, each from a reset; returns statistics.
+
+        ``progress(fraction)`` is told the share of the pushes done, step by step.
+        """
         from planshift.planning.controller import Controller
         from planshift.planning.planner import plan
 
         m = self.model
         pushes = reached = 0
         groups = [g for g in range(1, len(m.groups)) if len(m.groups[g]) == 1 and m.tip_mode(g) is not None]
-        for g in groups:
-            for sign in (1.0, -1.0):
+        report = progress or (lambda f: None)
+        n_push = max(2 * len(groups), 1)
+        for gi, g in enumerate(groups):
+            for si, sign in enumerate((1.0, -1.0)):
+                k_push = 2 * gi + si
+                report(k_push / n_push)
                 obs = self._reset()
                 extreme = observed_extreme(m, g, sign)
                 if extreme is None:
@@ -112,7 +119,9 @@ class FrontierExplorer:
                 pushes += 1
                 ctl = Controller(m, p, max_steps=steps_per_push, speed=SPEED)
                 blocked, done = 0, False
-                for _ in range(steps_per_push):
+                for n in range(steps_per_push):
+                    if n % 10 == 0:
+                        report((k_push + n / steps_per_push) / n_push)
                     r = ctl.step(obs.y, obs.theta)
                     if r["done"]:
                         done = bool(r.get("success"))
@@ -128,6 +137,7 @@ class FrontierExplorer:
                 self.log.append({"group": g, "sign": sign, "extreme": extreme, "target": list(target.values())[0],
                                  "reached": done, "steps": ctl.steps, "end": float(ctl._filter.x[0]),
                                  "reason": None if done else r.get("reason"), "stop": blocked >= BLOCKED_STEPS})
+        report(1.0)
         return {"pushes": pushes, "reached": reached, "stops": len(self.stops)}
 
     def _reset(self):

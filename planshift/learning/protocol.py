@@ -161,8 +161,8 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
         ("babble", c["babble_step"] * n_babble), ("fit", c["fit1"]),
         ("explore2", c["explore_step"] * budget.explore2_steps), ("fit", c["fit2"] if explore else 0.0),
         ("explore3" if explore else "reach", c["explore_step"] * budget.explore3_steps + c["reach"]),
-        ("frontier", (c["explore_step"] * budget.frontier_steps * 2 * len(scene.objects) + c["fit2"])
-         if budget.frontier_steps else 0.0)])
+        # step 6's refit adds only boundaries first seen there: mostly none, so its cost is the pushes'
+        ("frontier", c["explore_step"] * budget.frontier_steps * 2 * len(scene.objects) if explore else 0.0)])
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -216,9 +216,9 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
         t0 = time.perf_counter()
         within = bar.start(5)
         fx = FrontierExplorer(world, model, disc, rng)
-        frontier = fx.run(budget.frontier_steps)
-        within(0.6)
-        model = _fit(scene, seed, settings, disc, model, refit_boundaries="new")
+        frontier = fx.run(budget.frontier_steps, progress=lambda f: within(0.9 * f))
+        model = _fit(scene, seed, settings, disc, model, refit_boundaries="new",
+                     progress=lambda f: within(0.9 + 0.09 * f))
         model.reach = _reach(model)
         model.reach.add_stops(fx.stops)
         timings["frontier_s"] = time.perf_counter() - t0

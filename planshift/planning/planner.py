@@ -342,7 +342,9 @@ def _via_points(model, y, chain, g, goal):
     via, predicted = [], []
     for k, (pusher, pushed) in enumerate(links):
         point, info = points[k]
-        start = y[model.groups[pusher]] if k == 0 else points[k - 1][0] * 0 + y[model.groups[pusher]]
+        # each mode moves its tip group from where it is now (a via point is the *pusher's* point,
+        # of another group and dimension: it is not where the next group starts)
+        start = y[model.groups[pusher]]
         via.append({"boundary": [pusher, pushed], "point": point.tolist(), **info})
         predicted.append({"mode": chain[: k + 1], "group": pusher,
                           "from": start.tolist(), "to": point.tolist(),
