@@ -178,10 +178,10 @@ def test_learn_from_a_babbling_log(tmp_path):
     assert only.returncode == 0, only.stderr
     s = json.loads(only.stdout)
     assert s["groups"][:2] == [[0, 1], [2]]  # the hand and the box, from the log alone
-    assert s["steps"] == {"babble": 1500, "explore2": 0, "explore3": 0} and s["source"] == "log only"
+    assert s["steps"] == {"babble": 1500, "explore2": 0, "explore3": 0, "frontier": 0} and s["source"] == "log only"
     explored = json.loads(cli("learn", "--log", log, "--scene", "paper", "--quiet",
                               "--budget", json.dumps({"explore2_steps": 100, "explore3_steps": 100})).stdout)
-    assert explored["steps"] == {"babble": 1500, "explore2": 100, "explore3": 100}
+    assert explored["steps"] == {"babble": 1500, "explore2": 100, "explore3": 100, "frontier": 150}
     assert explored["source"] == "log + exploration"
     # the model learned from the log alone plans for the box
     plan = cli("plan", "--model", tmp_path / "m.npz", "--target", "2=0.5")
