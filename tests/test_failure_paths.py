@@ -1,13 +1,14 @@
 """Every way the controller and the planner stop, forced on purpose, each with its reason (issue 16).
 
 Controller (Alg. II step 4 and our re-planning, ``planshift.planning.controller``):
-* a push the world blocks gives up after the re-plan bound;
+* a push the world blocks gives up when backing off and re-planning stops helping (or at an
+  explicit re-plan bound);
 * an object moved away from the hand mid-push makes it re-plan, and it still succeeds;
 * an object moved past its target mid-push makes the re-plan refuse (nothing can pull it back).
 
 Planner refusals (``planshift.planning.planner``): a mode sequence never observed, no push in the
-needed direction, no boundary learned, and targets just past the edge of a reachable region (and
-just inside it, which must plan).
+needed direction, no boundary learned; targets just past the edge of a reachable region plan
+through the chain (issue 12), far past it are refused.
 
 All on the shared paper model (``paper_model`` in conftest: learn seed 0, whose transitions are hand,
 hand+box and hand+box+disc).  A model is changed only as a copy.
@@ -63,17 +64,18 @@ def start():
 
 
 # ------------------------------------------------------------------------------------ controller
-def test_a_blocked_push_gives_up_after_the_replan_bound(paper_model):
-    """The box's rail ends 0.01 left of where it starts: Task 2 pushes it left and cannot."""
+def test_a_blocked_push_gives_up_when_recoveries_stop_helping(paper_model):
+    """The box's rail ends 0.01 left of where it starts: Task 2 pushes it left and cannot.  There is
+    no fixed number of re-plans (issue 12): it backs off and tries again until that stops helping."""
     data = json.loads(json.dumps(PAPER_SCENE))
     data["objects"][0]["rail"]["limits"] = [0.74, 1.8]
     data["objects"][0]["initial"] = 0.75
     blocked = parse_scene(data)
     r = rollout(paper_model, target=TASK2, seed=0, scene=blocked)
     assert not r["success"]
-    assert r["reason"] == "gave up after 8 re-plans (no progress)", r["reason"]
-    assert r["replans"] == 8  # the re-plans made
-    assert r["steps"] < 600  # the re-plan bound stopped it, not the step bound
+    assert r["reason"].startswith("gave up: the target came no closer over the last"), r["reason"]
+    assert r["replans"] >= 1  # it did try again
+    assert r["steps"] < 600  # futility stopped it, not the step bound
     assert r["plan"]["mode_sequence"] == [[0], [0, 1]]
     assert min(row[BOX] for row in r["trajectory"]) >= 0.74 - 1e-6
 
@@ -119,7 +121,7 @@ def test_an_object_moved_past_its_target_makes_the_replan_refuse(paper_model):
     ctl, r, obs = drive(paper_model, world, obs, p, disturb=disturb)
     assert moved, "the disc never moved"
     assert not r["success"]
-    assert r["reason"] == "re-plan refused: no push in the needed direction was ever observed", r["reason"]
+    assert r["reason"].startswith("re-plan refused: target y[3] = 1.700 lies behind where pushing can take group 2"), r["reason"]
     assert r["replans"] == ctl.replans == 1  # the one that was refused
     assert obs.y_true[DISC] > 1.7 + 0.05  # left past the target: nothing was tried that cannot work
 
@@ -133,18 +135,25 @@ def test_replans_are_bounded_by_max_replans(paper_model):
     obs = world.reset(seed=0)
     p = plan(paper_model, observation=obs.y, joints=obs.theta, target=TASK2)
     ctl, r, _ = drive(paper_model, world, obs, p, max_replans=2)
-    assert not r["success"] and r["reason"] == "gave up after 2 re-plans (no progress)", r["reason"]
+    assert not r["success"] and r["reason"].startswith("gave up after 2 re-plans ("), r["reason"]
     assert r["replans"] == ctl.replans == 2  # the third was not attempted
 
 
 # ------------------------------------------------------------------------------------ planner
 def test_a_mode_sequence_never_observed_is_refused(paper_model, start):
+    """τ need not be in T as a whole when each of its transitions was seen (issue 12: a mode seen
+    a few times still counts when consistent with the chain); without the box–disc contacts it is
+    refused as unexplored."""
     m = copy_of(paper_model)
     tau = tuple(m.tip_mode(g) for g in m.chain(2))  # hand -> hand+box -> hand+box+disc
     assert tau in m.reach.transitions
     m.reach.transitions.discard(tau)
-    with pytest.raises(UnreachableTargetError, match="the mode sequence to move group 2 was never observed"):
+    plan(m, observation=start.y, joints=start.theta, target={DISC: 1.9})  # its transitions were observed
+    b = m.boundaries[(1, 2)]
+    b.contact_x = b.contact_x[:0]
+    with pytest.raises(UnreachableTargetError, match="the mode sequence to move group 2 was never observed") as err:
         plan(m, observation=start.y, joints=start.theta, target={DISC: 1.9})
+    assert err.value.kind == "unexplored"
     plan(m, observation=start.y, joints=start.theta, target=TASK2)  # the box's sequence is still known
 
 
@@ -164,7 +173,7 @@ def test_no_push_in_the_needed_direction_is_refused(paper_model, start):
     lowest = min(float(pts.min()) for _, pts in m.reach.cells_of(tau))
     target = lowest - 0.5 * m.reach.radius[2]
     assert target < start.y[DISC]
-    with pytest.raises(UnreachableTargetError, match="no push in the needed direction was ever observed"):
+    with pytest.raises(UnreachableTargetError, match="behind where pushing can take"):
         plan(m, observation=start.y, joints=start.theta, target={DISC: target})
 
 
@@ -175,20 +184,25 @@ def test_the_box_pushed_only_one_way_refuses_the_other(paper_model, start):
     right = b.contact_dv[:, 0] > 0
     assert 0 < right.sum() < len(right)
     b.contact_x, b.contact_du, b.contact_dv = b.contact_x[right], b.contact_du[right], b.contact_dv[right]
-    with pytest.raises(UnreachableTargetError, match="no push in the needed direction was ever observed"):
+    with pytest.raises(UnreachableTargetError, match="behind where pushing can take"):
         plan(m, observation=start.y, joints=start.theta, target=TASK2)
     plan(m, observation=start.y, joints=start.theta, target={BOX: 1.0})  # to the right: still planned
 
 
 @pytest.mark.parametrize("group, index", [(1, BOX), (2, DISC)])
-def test_targets_just_past_the_reachable_region_are_refused(paper_model, start, group, index):
-    """R_τ(g) of III.30 is the observed positions inflated by R_r: 1 mm inside its edge plans,
-    1 mm outside is refused (on the far side, where the push direction was observed)."""
+def test_targets_just_past_the_reachable_region_are_planned_through_the_chain(paper_model, start, group, index):
+    """R_τ(g) of III.30 is the observed positions inflated by R_r: 1 mm inside its edge plans from
+    the data; 1 mm outside plans too, extrapolated through the chain — the hand can follow the push
+    on (issue 12, DESIGN 12) — and far past where the hand can follow is refused as infeasible."""
     m = paper_model
     tau = tuple(m.tip_mode(g) for g in m.chain(group))
     edge = max(float(pts.max()) for _, pts in m.reach.cells_of(tau)) + m.reach.radius[group]
     inside = plan(m, observation=start.y, joints=start.theta, target={index: edge - 1e-3})
-    assert inside.mode_sequence == [m.mode_groups(t) for t in tau]
-    # the reason says where pushing took the group during learning (issue 15)
-    with pytest.raises(UnreachableTargetError, match="behind where pushing can take"):
-        plan(m, observation=start.y, joints=start.theta, target={index: edge + 1e-3})
+    assert inside.mode_sequence == [m.mode_groups(t) for t in tau] and not inside.reach_extrapolated
+    outside = plan(m, observation=start.y, joints=start.theta, target={index: edge + 1e-3})
+    assert outside.reach_extrapolated and outside.mode_sequence == inside.mode_sequence
+    # far past it, but inside its rail (the rail's end is a refusal of its own): the hand cannot follow
+    far = min(edge + 1.0, m.scene.objects[group - 1].rail.limits[1] - 0.01)
+    with pytest.raises(UnreachableTargetError, match="beyond what the learned kinematics reaches") as err:
+        plan(m, observation=start.y, joints=start.theta, target={index: far})
+    assert err.value.kind == "infeasible"

@@ -1,10 +1,18 @@
 """The learning protocol of paper Section IV, as one call.
 
-1. babble (default 3000 steps) and discover groups and modes from the log;
+1. babble (default 3000 steps) and discover groups and modes from the log; then (ours)
+   drive each joint to both ends of its range, since the hand's reach is the kinematics
+   over the joint range seen;
 2. fit θ → hand and the group mappings, the SVM of every boundary found, and its curves;
 3. explore mode 2 (default 200 steps) with mode keeping — where the disc is usually first moved;
 4. refit mappings and boundaries (boundary 2–3 is a point);
-5. explore modes 2 and 3 (default 200 steps), then fill the reach database.
+5. explore modes 2 and 3 (default 200 steps), then fill the reach database;
+6. (ours) planned pushes past every group's observed reach, both ways (default up to 150
+   steps each, :mod:`planshift.learning.frontier`): data to the frontier, a further object
+   found, and where pushes stop; then refit and fill the reach database again.
+
+Links are the chain's (each group's pusher) and the direct pushes beside it
+(:mod:`planshift.learning.links`); a link's mapping and boundary pool every chain it can end.
 
 Mode discovery runs online through every phase, so a group first moved in
 any phase is taken in then.  ``progress(stage, fraction)`` reports progress.
@@ -20,6 +28,8 @@ import numpy as np
 from planshift.world.babble import babble
 from planshift.errors import InvalidInputError, PlanshiftError
 from planshift.learning.explore import Explorer
+from planshift.learning.frontier import FrontierExplorer, sweep_joints
+from planshift.learning.links import direct_links
 from planshift.boundary.learned import Boundary
 from planshift.mapping.adapters import GroupMap, Kinematics
 from planshift.learning.model import Model, Settings
@@ -47,7 +57,7 @@ _COST_S = {"babble_step": 2.5e-4, "explore_step": 2.0e-3, "fit1": 4.0, "fit2": 7
 
 @dataclass(frozen=True)
 class Budget:
-    """Steps per phase (the paper: 3000 + 200 + 200).
+    """Steps per phase (the paper: 3000 + 200 + 200; ``frontier_steps`` is ours, per push of step 6).
 
     ``LIMITS`` holds the accepted range of each field (also what ``planshift learn --help`` lists).
     """
@@ -55,9 +65,10 @@ class Budget:
     babble_steps: int = 3000
     explore2_steps: int = 200
     explore3_steps: int = 200
+    frontier_steps: int = 150   # per object group and direction (ours, step 6)
 
     LIMITS = {"babble_steps": (MIN_BABBLE_STEPS, MAX_STEPS), "explore2_steps": (0, MAX_STEPS),
-              "explore3_steps": (0, MAX_STEPS)}
+              "explore3_steps": (0, MAX_STEPS), "frontier_steps": (0, MAX_STEPS)}
 
     @classmethod
     def parse(cls, b: "Budget | dict | None") -> "Budget":
@@ -141,7 +152,7 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
     if log is not None:
         _check_log(log, scene)
     if not explore:
-        budget = Budget(babble_steps=budget.babble_steps, explore2_steps=0, explore3_steps=0)
+        budget = Budget(babble_steps=budget.babble_steps, explore2_steps=0, explore3_steps=0, frontier_steps=0)
     settings = settings or Settings()
     from_log = log is not None
     n_babble = len(log) if log is not None else budget.babble_steps
@@ -149,7 +160,9 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
     bar = _Progress(progress or (lambda stage, fraction: None), [
         ("babble", c["babble_step"] * n_babble), ("fit", c["fit1"]),
         ("explore2", c["explore_step"] * budget.explore2_steps), ("fit", c["fit2"] if explore else 0.0),
-        ("explore3" if explore else "reach", c["explore_step"] * budget.explore3_steps + c["reach"])])
+        ("explore3" if explore else "reach", c["explore_step"] * budget.explore3_steps + c["reach"]),
+        # step 6's refit adds only boundaries first seen there: mostly none, so its cost is the pushes'
+        ("frontier", c["explore_step"] * budget.frontier_steps * 2 * len(scene.objects) if explore else 0.0)])
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -162,6 +175,8 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
     if log is None:
         log = babble(scene, budget.babble_steps, babble_seed, world=world)
     disc = ModeDiscovery().fit(log)
+    if explore:
+        sweep_joints(world, disc, rng)  # (ours) every joint to both ends of its range
     timings["babble_s"] = time.perf_counter() - t0
     if not disc.groups_:
         raise PlanshiftError(_nothing_found(log, disc))
@@ -195,11 +210,24 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
     model.reach = _reach(model)
     timings["explore3_s" if explore else "reach_s"] = time.perf_counter() - t0
 
+    # 6. (ours) planned pushes to the frontier of every group's reach, and where pushes stop
+    frontier = {"pushes": 0, "reached": 0, "stops": 0}
+    if explore and budget.frontier_steps > 0:
+        t0 = time.perf_counter()
+        within = bar.start(5)
+        fx = FrontierExplorer(world, model, disc, rng)
+        frontier = fx.run(budget.frontier_steps, progress=lambda f: within(0.9 * f))
+        model = _fit(scene, seed, settings, disc, model, refit_boundaries="new",
+                     progress=lambda f: within(0.9 + 0.09 * f))
+        model.reach = _reach(model)
+        model.reach.add_stops(fx.stops)
+        timings["frontier_s"] = time.perf_counter() - t0
+
     timings["total_s"] = time.perf_counter() - t_start
     model.timings = {k: round(v, 3) for k, v in timings.items()}
-    model.stats = {"mode_keeping": {"explore2": keep2, "explore3": keep3},
+    model.stats = {"mode_keeping": {"explore2": keep2, "explore3": keep3}, "frontier": frontier,
                    "steps": {"babble": n_babble, "explore2": budget.explore2_steps,
-                             "explore3": budget.explore3_steps},
+                             "explore3": budget.explore3_steps, "frontier": budget.frontier_steps},
                    "source": ("log" if from_log else "babble") + (" + exploration" if explore else " only")}
     if progress is not None:
         progress("done", 1.0)
@@ -243,56 +271,81 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
     data = disc.all_data()
     ok = np.all(np.isfinite(data["theta"]), axis=1)  # the hand is a function of θ in every mode
     kin = Kinematics().fit(data["theta"][ok], data["y"][ok][:, hand])
+    # the links: each group's pusher in the chain, and the direct pushes beside it
+    # (planshift.learning.links); a link's data are those of every chain it can end
+    direct = [(q, h) for q, h, _ in direct_links(disc)]
+    pairs = [(int(disc.pushers_[h]), h) for h in range(1, len(groups))
+             if disc.pushers_[h] is not None and disc.pushers_[h] >= 0] + direct
+    skeleton = Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps={},
+                     boundaries={}, reach=ReachDatabase(radius={}), links={k: None for k in direct})
+    lab = data["mode"]
     maps: dict[int, GroupMap] = {}
-    for h in range(1, len(groups)):
-        p = disc.pushers_[h]
-        mode = disc.tip_mode(h)
-        if p is None or p < 0 or mode is None:
-            continue
-        md = disc.mode_data(mode)
-        if len(md["y"]) < 5:
-            continue
-        maps[h] = GroupMap().fit_steps(md["y_prev"][:, groups[p]], md["y"][:, groups[p]],
-                                       md["y_prev"][:, groups[h]], md["y"][:, groups[h]])
-    report(0.02)
+    links: dict[tuple[int, int], GroupMap] = {}
     boundaries = dict(prev.boundaries) if prev is not None else {}
     todo = []
-    if refit_boundaries:
-        for (lo, up), bd in disc.B_.items():
-            if bd.n_upper < 5 or bd.n_lower < 5 or bd.pushed not in maps:
-                continue
-            if refit_boundaries == "new" and (bd.pusher, bd.pushed) in boundaries:
-                continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
-            todo.append(((lo, up), bd))
-    weight = [float(len(bd.x)) for _, bd in todo]
+    for p, h in pairs:
+        # (lower, upper) modes: p at the tip of one of its chains, then that chain pushing h
+        ctx = [(disc.mode_of_groups(c), disc.mode_of_groups(c + [h])) for c in skeleton.chains(p)]
+        ctx = [(lo, up) for lo, up in ctx if lo is not None and up is not None]
+        if not ctx:
+            continue
+        ups = np.isin(lab, [up for _, up in ctx])
+        if np.count_nonzero(ups) < 5:
+            continue
+        gm = GroupMap().fit_steps(data["y_prev"][ups][:, groups[p]], data["y"][ups][:, groups[p]],
+                                  data["y_prev"][ups][:, groups[h]], data["y"][ups][:, groups[h]])
+        if (p, h) in direct:
+            links[(p, h)] = gm
+        else:
+            maps[h] = gm
+        if not refit_boundaries or (refit_boundaries == "new" and (p, h) in boundaries):
+            continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
+        lows = np.isin(lab, [lo for lo, _ in ctx])
+        sel = lows | ups
+        d = np.where(lows[sel], 1, -1)
+        if np.count_nonzero(d > 0) >= 5 and np.count_nonzero(d < 0) >= 5:
+            todo.append((ctx[0], p, h, data["y"][sel][:, groups[p] + groups[h]], d,
+                         (data["y_prev"][ups], data["y"][ups])))
+    report(0.02)
+    weight = [float(len(t[3])) for t in todo]
     total = sum(weight) or 1.0
     done = 0.0
-    for ((lo, up), bd), w in zip(todo, weight):
-        def part(f, *, _base=done, _w=w, _off=0.0, _share=0.85):
-            report(0.02 + 0.98 * (_base + _w * (_off + _share * f)) / total)
+    for (modes, p, h, x, d, contacts), w in zip(todo, weight):
+        def part(f, *, _base=done, _w=w):
+            report(0.02 + 0.98 * (_base + _w * 0.85 * f) / total)
 
-        # The planner and mode keeping use F's shape near the contacts, which
-        # held-out accuracy does not measure: with the SVM's faster defaults
-        # (400 points, nearest-first subsampling) random disc targets
-        # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
-        # (bench/README.md), so learning keeps the validated working sets.
-        svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS,
-                          near_fraction=0.0).fit(bd.x, bd.d, progress=part)
-        F = svm.decision_function(bd.x)
-        nl = len(groups[bd.pusher])
-        b = Boundary(lower=lo, upper=up, pusher=bd.pusher, pushed=bd.pushed,
-                     pusher_cols=list(bd.columns[:nl]), pushed_cols=list(bd.columns[nl:]), svm=svm,
-                     f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
-        md = disc.mode_data(up)
-        b.set_contacts(md["y_prev"], md["y"])
-        b.fit_curves(bd.x, bd.d, n_nodes=settings.n_nodes,
-                     progress=lambda f, _base=done, _w=w: report(0.02 + 0.98 * (_base + _w * (0.85 + 0.15 * f)) / total))
-        boundaries[(bd.pusher, bd.pushed)] = b
+        def curves(f, *, _base=done, _w=w):
+            report(0.02 + 0.98 * (_base + _w * (0.85 + 0.15 * f)) / total)
+
+        boundaries[(p, h)] = _fit_boundary(disc, settings, seed, modes, p, h, x, d, contacts, part, curves)
         done += w
         report(0.02 + 0.98 * done / total)
     report(1.0)
-    return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps,
+    return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps, links=links,
                  boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}))
+
+
+def _fit_boundary(disc, settings, seed, modes, pusher, pushed, x, d, contacts, part, curves) -> Boundary:
+    """The SVM, the contacts and the curves of one boundary B_ij (III.6–III.9, III-E).
+
+    ``modes`` is the (lower, upper) pair of the link's own chain; ``x``, ``d`` and ``contacts``
+    (y_prev, y of the upper modes' steps) pool every chain the link can end.  ``part`` and
+    ``curves`` report the progress of the SVM and of the curves.
+    """
+    groups = disc.groups_
+    # The planner and mode keeping use F's shape near the contacts, which
+    # held-out accuracy does not measure: with the SVM's faster defaults
+    # (400 points, nearest-first subsampling) random disc targets
+    # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
+    # (bench/README.md), so learning keeps the validated working sets.
+    svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS, near_fraction=0.0).fit(x, d, progress=part)
+    F = svm.decision_function(x)
+    b = Boundary(lower=modes[0], upper=modes[1], pusher=pusher, pushed=pushed,
+                 pusher_cols=list(groups[pusher]), pushed_cols=list(groups[pushed]), svm=svm,
+                 f_range=float(np.percentile(F, 99) - np.percentile(F, 1)), bin_width=settings.bin_width)
+    b.set_contacts(*contacts)
+    b.fit_curves(x, d, n_nodes=settings.n_nodes, progress=curves)
+    return b
 
 
 def _reach(model: Model) -> ReachDatabase:
@@ -302,16 +355,19 @@ def _reach(model: Model) -> ReachDatabase:
     modes = range(len(disc.modes_))
     sizes = {m: model.mode_size(m) for m in modes}
 
+    chains = {m: model.chain_of_mode(m) for m in modes}
+
     def label(i, j, y):
-        tip = model.tip_of_mode(j)
-        b = model.boundary_between(model.pusher_of(tip), tip)
+        c = chains[j]
+        b = model.boundary_between(c[-2], c[-1]) if c is not None and len(c) > 1 else None
         if b is None:
             return ("c0:0", "0")
         return b.label_of(y, s_step=model.settings.s_step)
 
     tracker = TransitionTracker(db, tip_group={m: model.tip_of_mode(m) for m in modes},
                                 group_values=lambda g, y: y[model.groups[g]], sizes=sizes,
-                                label_transition=label, base_mode=model.tip_mode(0))
+                                label_transition=label, base_mode=model.tip_mode(0),
+                                consistent=lambda m: chains[m] is not None)
     data = disc.all_data()
     ep_prev = None
     for y, mode, ep in zip(data["y"], data["mode"], data["episode"]):

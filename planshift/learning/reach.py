@@ -9,6 +9,8 @@
 * D_τ(g) (III.29): observations of the tip group while in the last mode of τ,
   each new one kept only if farther than R_r from every kept one.
 * R_τ(g) (III.30): the union of the R_r-balls around D_τ(g).
+* stops (ours, :mod:`planshift.learning.frontier`): where a group was seen stopped while
+  pushed one way with the arm blocked — the end of its travel that way.
 
 The database is plain arrays and strings, so a model file stores it without
 pickle.
@@ -71,6 +73,21 @@ class ReachDatabase:
     transitions: set[Tau] = field(default_factory=set)
     cells: dict[str, np.ndarray] = field(default_factory=dict)
     cell_group: dict[str, int] = field(default_factory=dict)
+    stops: dict[str, float] = field(default_factory=dict)  # "group:+1" / "group:-1" -> value
+
+    def add_stops(self, stops) -> None:
+        """Record (group, direction, value) stops; several for one group and direction give their median."""
+        by: dict[str, list[float]] = {}
+        for g, sign, v in stops:
+            if not np.isfinite(v):
+                raise InvalidInputError("a stop must be finite")
+            by.setdefault(f"{int(g)}:{'+1' if sign > 0 else '-1'}", []).append(float(v))
+        for k, vs in by.items():
+            self.stops[k] = float(np.median(vs))
+
+    def stop(self, group: int, sign: float) -> float | None:
+        """Where group ``group`` was seen stopped pushed in direction ``sign`` (None: never)."""
+        return self.stops.get(f"{int(group)}:{'+1' if sign > 0 else '-1'}")
 
     def add_sequence(self, tau: Tau, sizes: dict[int, int]) -> None:
         """III.26: remember τ if each transition increases the number of moving variables."""
@@ -129,7 +146,7 @@ class ReachDatabase:
     def to_arrays(self) -> tuple[dict, dict[str, np.ndarray]]:
         meta = {"radius": {str(k): v for k, v in self.radius.items()},
                 "transitions": sorted(list(t) for t in self.transitions),
-                "cells": sorted(self.cells), "cell_group": self.cell_group}
+                "cells": sorted(self.cells), "cell_group": self.cell_group, "stops": dict(self.stops)}
         arrays = {f"cell{i}": self.cells[k] for i, k in enumerate(sorted(self.cells))}
         return meta, arrays
 
@@ -140,6 +157,7 @@ class ReachDatabase:
         for i, k in enumerate(meta["cells"]):
             db.cells[k] = np.asarray(arrays[f"cell{i}"], float)
             db.cell_group[k] = int(meta["cell_group"][k])
+        db.stops = {str(k): float(v) for k, v in meta.get("stops", {}).items()}
         return db
 
 
@@ -154,11 +172,19 @@ class TransitionTracker:
     sizes : mode id -> |I_C| of the mode.
     label_transition : (i, j, y) -> Step, the identification of a transition i → j (III.27–III.28).
     base_mode : the mode an episode starts in (the hand alone).
+    consistent : mode id -> whether its moving groups are a prefix of the chain (the hand and
+        every pusher of every moving group).  A step in any other mode contradicts the chain
+        — under noise, an object seen moving while its pusher's step was lost in the noise —
+        and is skipped: it would otherwise end τ and restart it from that mode, and every
+        transition after it in the episode would be filed under a sequence the planner
+        never asks for (DESIGN 13; ours).  Default: every mode is consistent.
     """
 
-    def __init__(self, db: ReachDatabase, *, tip_group, group_values, sizes, label_transition, base_mode: int) -> None:
+    def __init__(self, db: ReachDatabase, *, tip_group, group_values, sizes, label_transition, base_mode: int,
+                 consistent=None) -> None:
         self.db, self.tip_group, self.group_values = db, tip_group, group_values
         self.sizes, self.label_transition, self.base_mode = sizes, label_transition, base_mode
+        self.consistent = consistent or (lambda mode: True)
         self.reset()
 
     def reset(self) -> None:
@@ -169,7 +195,7 @@ class TransitionTracker:
 
     def observe(self, mode: int | None, y: np.ndarray) -> None:
         """One step: update τ on a mode change (III.26) and store the tip group's y (III.29)."""
-        if mode is None:  # nothing moved: the configuration is still where it was
+        if mode is None or not self.consistent(mode):  # nothing moved, or a step against the chain
             return
         current = self.tau[-1]
         if mode != current:

@@ -8,10 +8,10 @@ object's present position with the learned mapping) enclose it.  So:
 
 * the via point is approached from outside, along its normal (∇F points to
   the lower mode): a *staging* point p + d·n first, then p;
-* if the segment to the staging point passes through the disc that bounds
-  the object's curves (inflated by a margin), the hand detours through a
-  waypoint beside that disc — on the side with the shorter path among the
-  waypoints lying in the hand's reachable region R (III.30).
+* the hand keeps out of the convex hull of each object's observed contacts
+  (hand centres touching it: the object grown by the hand): if the segment to
+  the staging point passes through one, the hand takes the shortest path
+  around the hulls' corners, grown by a margin, among those it can reach.
 
 Contact choice: the push moves the pusher along the mapping's direction J;
 a contact whose normal is parallel to J pushes straight, one at a corner
@@ -24,70 +24,185 @@ import numpy as np
 
 def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and radius of a disc enclosing every observed contact, moved to the object's position."""
-    pts = b.contacts_now(y[b.pushed_cols], model.maps[b.pushed])
+    pts = b.contacts_now(y[b.pushed_cols], model.map_between(b.pusher, b.pushed))
     lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
     c = 0.5 * (lo + hi)  # the faces' midpoint: one face usually holds most contacts
     return c, float(np.max(np.linalg.norm(np.clip(pts, lo, hi) - c, axis=1)))
 
 
-def _segment_hits(a, b, c, r) -> bool:
-    ab = b - a
-    t = np.clip(np.dot(c - a, ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(a + t * ab - c)) < r
+def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndarray:
+    """Where the hand's centre cannot go without touching the object: a rectangle (4, 2), CCW.
 
+    The observed contacts, moved to the object's present position, are hand centres
+    touching it: the object grown by the hand covers them.  The hand-alone observations
+    (the lower mode), moved with the object likewise, are hand centres that did *not*
+    touch it: the object ends before them.  In the frame of the object's line of motion
+    in the hand's space (``GroupMap.follow_``):
 
-def contact_region(model, b, y: np.ndarray):
-    """The region the observed contacts enclose (their convex hull, moved to the object's position).
-
-    The contacts are hand-centre positions at which the hand touched the object, so the hand's
-    centre inside their hull means touching it.  A disc (:func:`object_disc`) overstates a box's
-    sides and cuts its corners: a path the disc test passed clipped a box corner and pushed it from
-    there (Task 3, seed 0).  Returns a ``scipy.spatial.Delaunay`` or None (too few contacts, 1-D).
+    * along it, between the two faces — each the median contact of the pushes from that
+      side; where pushes were seen from one side only, the depth behind that face is how
+      far behind it the hand was seen moving freely (the nearest 5 % of the free
+      observations across the face's middle; the face's extent if never);
+    * across it, over the contacts' spread (1st to 99th percentile), and — unless
+      ``certain`` — out to where the hand was seen moving freely alongside the object's
+      middle (the nearest 5 % beyond the contacts): what is known free, not only what is
+      known occupied, so that a route around it does not graze an edge no push touched.
     """
-    from scipy.spatial import Delaunay, QhullError
+    gmap = model.map_between(b.pusher, b.pushed)
+    pts = b.contacts_now(y[b.pushed_cols], gmap)
+    if pts.shape[1] != 2 or len(pts) < 2 or b.contact_dv is None or len(b.contact_dv) != len(pts):
+        c, rad = object_disc(model, b, y)
+        a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+        return c + rad / np.cos(np.pi / 16) * np.stack([np.cos(a), np.sin(a)], axis=1)
+    follow = getattr(gmap, "follow_", None)  # the object's line of motion in the hand's space
+    ax = follow[:, 0] / np.linalg.norm(follow[:, 0]) if follow is not None else \
+        -b.push_normal(gmap, np.ones(len(b.pushed_cols)))
+    lat = np.array([-ax[1], ax[0]])
+    sign = np.sign(b.contact_dv[:, 0])
+    along, across = pts @ ax, pts @ lat
+    free = _free_hand(model, b, y)
+    f_along, f_across = free @ ax, free @ lat
+    lo_l, hi_l = np.percentile(across, [1, 99])
+    faces = {s: float(np.median(along[sign == s])) for s in (1.0, -1.0) if np.count_nonzero(sign == s)}
+    if len(faces) == 2:
+        lo_a, hi_a = faces[1.0], faces[-1.0]  # "+" pushes from the low side, "−" from the high side
+    else:
+        (s, face), = faces.items()
+        c_lo, c_hi = np.percentile(across[sign == s], [25, 75])  # the face's middle, not its edges
+        behind = s * (f_along - face)  # how far into the object's side of the face
+        mid = (f_across >= c_lo) & (f_across <= c_hi) & (behind > 0.01)
+        depth = float(np.percentile(behind[mid], 5)) if np.count_nonzero(mid) >= 5 else float(hi_l - lo_l)
+        lo_a, hi_a = (face, face + depth) if s > 0 else (face - depth, face)
+    if hi_a < lo_a:
+        lo_a, hi_a = hi_a, lo_a
+    if not certain:
+        q = 0.25 * (hi_a - lo_a)
+        mid = (f_along >= lo_a + q) & (f_along <= hi_a - q)
+        above, below = f_across[mid & (f_across > hi_l)], f_across[mid & (f_across < lo_l)]
+        hi_l = float(np.percentile(above, 5)) if len(above) >= 5 else hi_l
+        lo_l = float(np.percentile(below, 95)) if len(below) >= 5 else lo_l
+    return np.array([lo_a * ax + lo_l * lat, hi_a * ax + lo_l * lat, hi_a * ax + hi_l * lat, lo_a * ax + hi_l * lat])
 
-    pts = b.contacts_now(y[b.pushed_cols], model.maps[b.pushed])
-    if pts.shape[1] != 2 or len(pts) < 4:
-        return None
-    lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
-    try:
-        return Delaunay(np.clip(pts, lo, hi))
-    except QhullError:
-        return None
+
+def _free_hand(model, b, y: np.ndarray) -> np.ndarray:
+    """Hand positions of the lower mode (the hand moving, the object not), moved to the object's present value."""
+    key = "_free_hand"
+    cached = getattr(b, key, None)
+    gmap = model.map_between(b.pusher, b.pushed)
+    if cached is None or cached[0] is not gmap:
+        data = model.discovery.mode_data(b.lower)["y"]
+        hand, q = data[:, b.pusher_cols], data[:, b.pushed_cols]
+        # dfollow is linear: hand + F(q_now − q) = (hand − Fq) + Fq_now
+        base = hand - np.array([gmap.dfollow(v) for v in q]) if len(q) else np.empty((0, len(b.pusher_cols)))
+        cached = (gmap, base)
+        setattr(b, key, cached)
+    return cached[1] + gmap.dfollow(y[b.pushed_cols])
 
 
-def _segment_enters(a, b, region, step: float = 0.005) -> bool:
-    if region is None:
-        return False
-    n = max(2, int(np.ceil(float(np.linalg.norm(b - a)) / step)) + 1)
-    samples = a[None, :] + np.linspace(0.0, 1.0, n)[1:-1, None] * (b - a)[None, :]
-    return bool(len(samples)) and bool(np.any(region.find_simplex(samples) >= 0))
+def staging_point(model, b, y: np.ndarray, point, normal, distance: float) -> np.ndarray:
+    """The point ``distance`` outside the object's polygon along the via point's outward normal.
 
-
-def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, float], *, margin: float = 0.08,
-          region=None) -> list[np.ndarray]:
-    """Waypoints from ``hand`` to ``staging`` that keep outside the object's disc.
-
-    The shortest path in the visibility graph of the hand, the staging point and 24 points
-    on the inflated circle around the object that lie in the hand's reachable region R:
-    one waypoint is not always enough (the disc overstates a box's corners).  With ``region``
-    (:func:`contact_region`) a segment must also stay out of the contacts' hull, which holds a
-    box's corners that the disc's core cuts off.
+    The via point lies on the learned F = 0, which may sit a little inside the face the
+    contacts show; the staging point is measured from whichever is farther out, and comes
+    closer (down to a tenth) where the full distance is out of the hand's reach.
     """
-    c, r = disc
-    r_out = r + margin
-    core = 0.85 * r  # the curves run a hand radius outside the object: its core is inside them
+    from planshift.learning.reach_chain import HAND_TOL, hand_reach
 
-    def blocked(a, b_) -> bool:
-        return _segment_hits(a, b_, c, core) or _segment_enters(a, b_, region)
+    point, normal = np.asarray(point, float), np.asarray(normal, float)
+    if b.pusher != 0 or len(point) != 2:
+        return point + distance * normal
+    n, c = _halfplanes(object_polygon(model, b, y))
+    # how far along the normal the point must move to leave every half-plane facing it
+    out = max(max([(ci - ni @ point) / (ni @ normal) for ni, ci in zip(n, c) if ni @ normal > 0.3], default=0.0), 0.0)
+    # near the edge of the hand's reach the full distance may be out of it: come in closer
+    tries = [point + (out + f * distance) * normal for f in (1.0, 0.5, 0.25, 0.1)]
+    ok = hand_reach(model).solve_many(np.array(tries))[1] <= HAND_TOL
+    return tries[int(np.argmax(ok))] if ok.any() else tries[-1]
 
-    if not blocked(hand, staging):
+
+def obstacles(model, y: np.ndarray) -> list[np.ndarray]:
+    """The polygons of every object the hand pushes (the objects it can run into)."""
+    out = []
+    for h in model.pushed_by(0):
+        b = model.boundary_between(0, h)
+        if b is not None and model.map_between(0, h) is not None and b.contact_x is not None and len(b.contact_x):
+            out.append(object_polygon(model, b, y))
+    return out
+
+
+def _halfplanes(poly: np.ndarray):
+    """(normals (k, 2), offsets (k,)) with n·x <= c inside, for a CCW convex polygon."""
+    e = np.roll(poly, -1, axis=0) - poly
+    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-15
+    return n, np.einsum("kd,kd->k", n, poly)
+
+
+def segment_hits(a, b, poly: np.ndarray, grow: float = 0.0) -> bool:
+    """Does the segment a → b pass through the polygon's interior, its sides moved out by ``grow``?  Cyrus–Beck."""
+    n, c = _halfplanes(poly)
+    c = c + grow
+    a, d = np.asarray(a, float), np.asarray(b, float) - np.asarray(a, float)
+    t0, t1 = 0.0, 1.0
+    for ni, ci in zip(n, c):
+        num, den = ci - ni @ a, ni @ d
+        if abs(den) < 1e-15:
+            if num < 0:
+                return False
+            continue
+        t = num / den
+        if den > 0:
+            t1 = min(t1, t)
+        else:
+            t0 = max(t0, t)
+        if t0 > t1:
+            return False
+    return t1 - t0 > 1e-9
+
+
+def _inside(p, poly: np.ndarray) -> bool:
+    n, c = _halfplanes(poly)
+    return bool(np.all(n @ np.asarray(p, float) <= c))
+
+
+def _grown(poly: np.ndarray, margin: float) -> list[np.ndarray]:
+    """The corners of the polygon offset outward by ``margin`` (two per vertex, one per edge normal)."""
+    n, _ = _halfplanes(poly)
+    out = []
+    for k, v in enumerate(poly):
+        out.append(v + margin * n[k - 1])
+        out.append(v + margin * n[k])
+    return out
+
+
+def route(model, hand: np.ndarray, staging: np.ndarray, polys: list[np.ndarray], *,
+          margin: float = 0.04) -> list[np.ndarray]:
+    """Waypoints from ``hand`` to ``staging`` that keep out of the objects' polygons.
+
+    The shortest path in the visibility graph of the hand, the staging point and the
+    polygons' corners grown by ``margin`` that the hand can reach (the learned kinematics
+    over the observed joint range, :mod:`planshift.learning.reach_chain`).
+    """
+    from planshift.learning.reach_chain import HAND_TOL, hand_reach
+
+    hand, staging = np.asarray(hand, float), np.asarray(staging, float)
+    # a polygon the hand is already in (it overstates the object a little) does not bind
+    # the first leg: the hand leaves it the shortest way the graph finds
+    around = [p for p in polys if not _inside(hand, p)]
+
+    def clear(a, b, first=False, last=False):
+        # a path keeps at least 40 % of the margin from every polygon — but the staging point
+        # lies just outside the object's face, so the last leg need only stay out of it
+        grow = -0.005 if last else 0.4 * margin
+        return not any(segment_hits(a, b, p, grow) for p in (around if first else polys))
+
+    if clear(hand, staging, first=True, last=True):
         return [staging]
-    hand_reach = _hand_reach_points(model)
-    ring = [c + r_out * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 24, endpoint=False)]
-    if hand_reach is not None:
-        ring = [w for w in ring if np.min(np.linalg.norm(hand_reach - w, axis=1)) <= 2 * model.settings.reach_radius]
-    nodes = [np.asarray(hand, float), *ring, np.asarray(staging, float)]
+    corners = [w for p in polys for w in _grown(p, margin)]
+    if corners:
+        ok = hand_reach(model).solve_many(np.array(corners))[1] <= HAND_TOL
+        corners = [w for w, keep in zip(corners, ok) if keep]
+    nodes = [hand, *corners, staging]
     n = len(nodes)
     dist = np.full(n, np.inf)
     prev = [-1] * n
@@ -99,14 +214,13 @@ def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, 
             break
         done[i] = True
         for j in range(n):
-            if done[j] or blocked(nodes[i], nodes[j]):
+            if done[j] or not clear(nodes[i], nodes[j], first=i == 0, last=j == n - 1):
                 continue
             d = dist[i] + float(np.linalg.norm(nodes[j] - nodes[i]))
             if d < dist[j]:
                 dist[j], prev[j] = d, i
-    if not np.isfinite(dist[-1]):  # no clear path: go out radially first, then on
-        out = c + r_out * (hand - c) / (np.linalg.norm(hand - c) + 1e-12)
-        return [out, staging]
+    if not np.isfinite(dist[-1]):  # no clear path (the hand starts inside a polygon): straight on
+        return [staging]
     path, k = [], n - 1
     while k > 0:
         path.append(nodes[k])
@@ -114,16 +228,8 @@ def route(model, hand: np.ndarray, staging: np.ndarray, disc: tuple[np.ndarray, 
     return path[::-1]
 
 
-def _hand_reach_points(model):
-    cells = list(model.reach.cells_of((model.tip_mode(0),)))
-    if cells:
-        return cells[0][1]
-    data = model.discovery.mode_data(model.tip_mode(0))["y"]
-    return data[:, model.groups[0]] if len(data) else None
-
-
 def contact_quality(model, b, point: np.ndarray, normal: np.ndarray, y: np.ndarray) -> float:
     """|cos| between the contact normal and the direction the pusher moves when pushing (1 = straight push)."""
     tip = b.pushed
-    probe = model.maps[tip].dlower(point, y[b.pushed_cols], np.ones(len(b.pushed_cols)))
+    probe = model.map_between(b.pusher, tip).dlower(point, y[b.pushed_cols], np.ones(len(b.pushed_cols)))
     return float(abs(probe @ normal) / (np.linalg.norm(probe) + 1e-12))

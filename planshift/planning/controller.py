@@ -4,22 +4,36 @@ Each step reads y and θ, decides a displacement in the current planning
 space — the β-normalised step toward the current subgoal (Alg. II (c)-i) —
 and turns it into Δθ down the chain (III.11) with mode keeping (Algorithm I
 with the direction given).  Subgoals: the via point of the next transition
-(approached from outside, :mod:`planshift.planning.approach`), then "into" the
-boundary until the next group moves, and in the target mode the target.
-When the planned mode is lost (contact slipped) or progress stalls, the
-controller re-plans from the current observation; it gives up with a reason
-after a bounded number of steps or re-plans.
+(approached from outside and around the objects, :mod:`planshift.planning.approach`),
+then "into" the boundary until the next group moves, and in the target mode the target.
+
+What moved is judged with mode discovery's noise model, and the target group's value
+is filtered (:mod:`planshift.planning.monitor`), so that a push slower than the noise is
+not taken for a lost contact and a noisy reading does not push past the target.  A mode
+whose moving groups include the planned chain counts as the planned mode (a box that
+pushes the disc along still moves the box).
+
+Recovery (ours; DESIGN 11).  When a transition does not happen where planned — the
+contact slipped, the hand bumped an object on the way, progress stalled — the controller
+backs off (the hand moves out along the contact normal, or back the way it came) and
+re-plans from the current observation, which approaches again from outside and around
+the objects.  There is no fixed number of re-plans: it gives up, with the reason, when
+the step budget is spent or when several recoveries in a row brought the target no closer.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from planshift.planning.approach import contact_region, object_disc, route
+from planshift.planning.approach import obstacles, route, staging_point
 from planshift.errors import UnreachableTargetError
 from planshift.mapping.chain import ChainMotion
+from planshift.planning.monitor import MotionMonitor, TargetFilter
 from planshift.planning.planner import Plan, plan as make_plan
 
 STAGING = 0.05
+BACKOFF = 0.06      # how far the hand backs off before it re-plans
+MAX_FUTILE = 4      # recoveries in a row that bring the target no closer, before giving up
+TOUCH_TRAVEL = 0.15  # the hand moves at most this far past the via point waiting for the object to move
 
 
 class Controller:
@@ -28,44 +42,78 @@ class Controller:
     Parameters
     ----------
     model, plan : the learned model and a plan from :func:`planshift.planning.planner.plan`.
-    tol : success when every target variable is within ``tol``.
-    max_steps, max_replans : give-up bounds.
+    tol : success when every target variable's estimate is within ``tol``.
+    max_steps : give-up bound on control steps.
+    max_replans : an optional fixed bound on re-plans (None: recoveries end when futile).
+    speed : factor on the steps β of the model's settings (learning's frontier pushes go faster).
     """
 
-    def __init__(self, model, plan: Plan, *, tol: float = 0.004, max_steps: int = 600, max_replans: int = 8) -> None:
+    def __init__(self, model, plan: Plan, *, tol: float = 0.004, max_steps: int = 600,
+                 max_replans: int | None = None, speed: float = 1.0) -> None:
         self.model, self.plan = model, plan
         self.tol, self.max_steps, self.max_replans = tol, max_steps, max_replans
+        st = model.settings
+        self.hand_step, self.object_step = speed * st.hand_step, speed * st.object_step
         self.motion = ChainMotion(model)
+        self.monitor = MotionMonitor(model)
         self.steps = 0
         self.replans = 0
         self.modes_seen: list[list[int]] = []
-        self._y_prev = None
+        self._filter: TargetFilter | None = None
+        self._cmd = None          # displacement of the target group commanded last step
+        self._hand_prev = None
+        self._futile, self._best_error = 0, np.inf
         self._reset_stage()
 
     # -- state -----------------------------------------------------------------------------
     def _reset_stage(self) -> None:
         self.k = 0                 # index into the chain: groups chain[0..k] are moving
-        self.chain = self.model.chain(self.plan.group)
-        self.sub = "route"         # route → touch → (next k) … → target
+        self.chain = list(self.plan.chain) or self.model.chain(self.plan.group)
+        self.sub = "route"         # route → touch → (next k) … → target; backoff before a re-plan
         self.ways = None
         self.anchors: dict = {}
-        self.best, self.since, self.lost = np.inf, 0, 0
+        self.best, self.since, self.unseen, self.touch_travel = np.inf, 0, 0, 0.0
         if len(self.chain) == 1:
             self.sub = "target"
 
-    def _replan(self, y, theta, why: str) -> dict | None:
-        if self.replans >= self.max_replans:  # ``replans`` counts the re-plans made, never more
+    def _recover(self, y, why: str, away=None) -> dict | None:
+        """Back off (the hand moves ``away``, or back the way it came), then re-plan — or give up."""
+        err = self.error()
+        if err < self._best_error - 0.002:
+            self._best_error, self._futile = err, 0
+        else:
+            self._futile += 1
+        if self.max_replans is not None and self.replans >= self.max_replans:  # counts the re-plans made
             return {"done": True, "success": False, "reason": f"gave up after {self.max_replans} re-plans ({why})"}
+        if self._futile > MAX_FUTILE:
+            return {"done": True, "success": False,
+                    "reason": f"gave up: the target came no closer over the last {MAX_FUTILE} recoveries ({why})"}
         self.replans += 1
+        hand = y[self.model.groups[0]]
+        if away is None and self._hand_prev is not None:
+            away = self._hand_prev - hand
+        self._why = why
+        if away is None or float(np.linalg.norm(away)) < 1e-9:
+            return self._replan(y)
+        self.sub, self._back = "backoff", 0
+        self.ways = [hand + BACKOFF * np.asarray(away, float) / float(np.linalg.norm(away))]
+        return None
+
+    def _replan(self, y) -> dict | None:
         try:
-            self.plan = make_plan(self.model, observation=y, joints=theta, target=self.plan.target)
+            self.plan = make_plan(self.model, observation=y, joints=self._theta, target=self.plan.target)
         except UnreachableTargetError as exc:
             return {"done": True, "success": False, "reason": f"re-plan refused: {exc.reason}"}
         self._reset_stage()
         return None
 
-    def error(self, y) -> float:
-        return float(max(abs(y[i] - v) for i, v in self.plan.target.items()))
+    def error(self, y=None) -> float:
+        """Largest distance of the target variables from the target (their filtered estimate)."""
+        if self._filter is None:
+            if y is None:
+                return np.inf
+            return float(max(abs(y[i] - v) for i, v in self.plan.target.items()))
+        return float(np.max(np.abs(self._filter.x - self._goal)))
 
     # -- state, to continue elsewhere ----------------------------------------------------------------
     def to_state(self) -> dict:
@@ -78,16 +126,24 @@ class Controller:
         def arr(v):
             return None if v is None else [float(x) for x in np.ravel(v)]
 
-        replanned = self.replans > 0
+        def num(v):
+            return None if v is None or not np.isfinite(v) else float(v)
+
+        f = self._filter
         return {
-            "plan": _plain(self.plan.to_dict()) if replanned else None,
+            "plan": _plain(self.plan.to_dict()) if self.replans > 0 else None,
             "steps": self.steps, "replans": self.replans, "modes_seen": self.modes_seen,
-            "y_prev": arr(self._y_prev), "k": self.k, "sub": self.sub,
+            "k": self.k, "sub": self.sub,
             "ways": None if self.ways is None else [arr(w) for w in self.ways],
             "anchors": [[int(g), arr(a), arr(b)] for g, (a, b) in self.anchors.items()],
-            "best": None if not np.isfinite(self.best) else float(self.best),
-            "since": self.since, "lost": self.lost,
-            "touch_n": arr(getattr(self, "_touch_n", None)),
+            "best": num(self.best), "since": self.since, "unseen": self.unseen,
+            "touch_travel": float(self.touch_travel), "touch_from": num(getattr(self, "_touch_from", None)),
+            "touch_n": arr(getattr(self, "_touch_n", None)), "back": getattr(self, "_back", 0),
+            "why": getattr(self, "_why", None),
+            "monitor": {"prev": arr(self.monitor._prev), "rest": [[float(v) for v in r] for r in self.monitor._rest]},
+            "filter": None if f is None else {"x": arr(f.x), "p": arr(f.p)},
+            "cmd": arr(self._cmd), "hand_prev": arr(self._hand_prev),
+            "futile": self._futile, "best_error": num(self._best_error),
         }
 
     @classmethod
@@ -100,14 +156,30 @@ class Controller:
         ctl = cls(model, start, **kwargs)
         ctl.steps, ctl.replans = int(state["steps"]), int(state["replans"])
         ctl.modes_seen = [list(m) for m in state["modes_seen"]]
-        ctl._y_prev = arr(state["y_prev"])
         ctl.k, ctl.sub = int(state["k"]), str(state["sub"])
         ctl.ways = None if state["ways"] is None else [arr(w) for w in state["ways"]]
         ctl.anchors = {int(g): (arr(a), arr(b)) for g, a, b in state["anchors"]}
         ctl.best = np.inf if state["best"] is None else float(state["best"])
-        ctl.since, ctl.lost = int(state["since"]), int(state["lost"])
+        ctl.since, ctl.unseen = int(state["since"]), int(state["unseen"])
+        ctl.touch_travel = float(state["touch_travel"])
+        if state.get("touch_from") is not None:
+            ctl._touch_from = float(state["touch_from"])
         if state.get("touch_n") is not None:
             ctl._touch_n = arr(state["touch_n"])
+        ctl._back = int(state.get("back", 0))
+        if state.get("why") is not None:
+            ctl._why = str(state["why"])
+        mon = state["monitor"]
+        ctl.monitor._prev = arr(mon["prev"])
+        ctl.monitor._rest = [list(map(float, r)) for r in mon["rest"]]
+        if state["filter"] is not None:
+            idx = model.groups[ctl.plan.group]
+            ctl._goal = np.array([ctl.plan.target[i] for i in idx])
+            ctl._filter = TargetFilter(model.discovery.noise_[idx], state["filter"]["x"])
+            ctl._filter.p = arr(state["filter"]["p"])
+        ctl._cmd, ctl._hand_prev = arr(state["cmd"]), arr(state["hand_prev"])
+        ctl._futile = int(state["futile"])
+        ctl._best_error = np.inf if state["best_error"] is None else float(state["best_error"])
         return ctl
 
     # -- one step ------------------------------------------------------------------------------
@@ -115,12 +187,23 @@ class Controller:
         m = self.model
         y = np.asarray(observation, float)
         theta = np.asarray(joints, float)
-        mode = m.classify(self._y_prev, y) if self._y_prev is not None else None
-        self._y_prev = y.copy()
+        self._theta = theta
+        mode = self.monitor.update(y)
+        idx = m.groups[self.plan.group]
+        if self._filter is None:
+            self._goal = np.array([self.plan.target[i] for i in idx])
+            self._filter = TargetFilter(m.discovery.noise_[idx], y[idx])
+        else:
+            moved_alone = self._cmd is None and mode is not None and self.plan.group in m.mode_groups(mode)
+            if moved_alone:  # moved although not driven (pushed along, bumped): follow the readings
+                self._filter = TargetFilter(m.discovery.noise_[idx], y[idx])
+            else:
+                self._filter.update(y[idx], self._cmd)
+        self._cmd = None
         if mode is not None and (not self.modes_seen or self.modes_seen[-1] != m.mode_groups(mode)):
             self.modes_seen.append(m.mode_groups(mode))
         out = {"mode": m.mode_groups(mode) if mode is not None else None, "stage": self.sub, "replans": self.replans}
-        if self.error(y) <= self.tol and self.sub == "target":
+        if self.error() <= self.tol and self.sub == "target":
             return {**out, "dtheta": [0.0] * len(theta), "done": True, "success": True}
         self.steps += 1
         if self.steps > self.max_steps:
@@ -131,32 +214,65 @@ class Controller:
         if verdict is not None:
             return {**out, "dtheta": [0.0] * len(theta), **verdict}
         dtheta = self._act(y, theta)
+        self._hand_prev = y[m.groups[0]].copy()
         return {**out, "stage": self.sub, "dtheta": [float(v) for v in dtheta], "done": False}
+
+    def _wrong_way(self, y, k: int, depth: int) -> bool:
+        """Did a group that started moving go against its planned push (the wrong face was touched)?"""
+        m = self.model
+        for j in range(k, depth):
+            v = self.plan.via_points[j] if j < len(self.plan.via_points) else None
+            if v is None or not any(v.get("direction", [])):
+                continue
+            moved = y[m.groups[self.chain[j + 1]]] - np.asarray(v["pushed_at_plan"], float)
+            if float(moved @ np.asarray(v["direction"], float)) < 0:
+                return True
+        return False
+
+    def _depth(self, mode) -> int:
+        """The deepest k such that the chain's groups 0..k all move in ``mode`` (−1: not even the hand)."""
+        gs = set(self.model.mode_groups(mode))
+        k = -1
+        while k + 1 < len(self.chain) and self.chain[k + 1] in gs:
+            k += 1
+        return k
 
     def _advance(self, y, theta, mode) -> dict | None:
         m = self.model
         chain, k = self.chain, self.k
+        if self.sub == "backoff":
+            self._back += 1
+            if np.linalg.norm(y[m.groups[0]] - self.ways[0]) < 0.01 or self._back > 8:
+                return self._replan(y)
+            return None
+        depth = self._depth(mode) if mode is not None else None
+        outside = mode is not None and not set(m.mode_groups(mode)) <= set(chain)
         if self.sub in ("route", "touch"):
             # the planned transition happened — possibly straight into a deeper mode of the
             # chain (the object was already touching the next one): skip to that stage
-            deeper = [j for j in range(k + 1, len(chain)) if mode is not None and mode == m.tip_mode(chain[j])]
-            if deeper:
-                for j in range(k, deeper[0]):
+            if depth is not None and depth > k and not self._wrong_way(y, k, depth):
+                for j in range(k, depth):
                     lower, nxt = chain[j], chain[j + 1]
                     self.anchors[lower] = (y[m.groups[lower]].copy(), y[m.groups[nxt]].copy())
-                self.k = deeper[0]
+                self.k = depth
                 self.sub = "target" if self.k == len(chain) - 1 else "route"
-                self.ways, self.best, self.since, self.lost = None, np.inf, 0, 0
+                self.ways, self.best, self.since, self.unseen, self.touch_travel = None, np.inf, 0, 0, 0.0
                 return None
-            if mode is not None and mode != m.tip_mode(chain[k]) and self.sub == "route":
-                return self._replan(y, theta, "an unplanned transition happened on the way")
-        else:
-            if mode is not None and mode != m.tip_mode(chain[-1]):
-                self.lost += 1
-                if self.lost >= 3:
-                    return self._replan(y, theta, "the planned mode was lost")
-            elif mode is not None:
-                self.lost = 0
+            if outside or (depth is not None and depth > k):  # touched the wrong group, or the wrong face
+                return self._recover(y, "an unplanned transition happened on the way")
+            if self.sub == "touch" and self.touch_travel > TOUCH_TRAVEL + self._touch_from:
+                return self._recover(y, "the planned transition did not happen", away=self._touch_n)
+        if (self.sub == "target" and len(chain) > 1) or (self.sub in ("route", "touch") and k > 0):
+            # pushing: the chain up to the tip must be seen moving; a slow push may go unseen
+            # a few steps under noise (MotionMonitor.patience)
+            need = len(chain) - 1 if self.sub == "target" else k
+            if depth is not None and depth >= need:
+                self.unseen = 0
+            else:
+                self.unseen += 1
+                if self.unseen >= self.monitor.patience(self.object_step):
+                    n = self.plan.via_points[0]["normal"] if self.plan.via_points else None
+                    return self._recover(y, "the planned mode was lost", away=n)
         # progress watchdog
         d = self._distance(y)
         if d < self.best - 0.002:
@@ -164,23 +280,29 @@ class Controller:
         else:
             self.since += 1
             if self.since > 25:
-                return self._replan(y, theta, "no progress")
+                return self._recover(y, "no progress")
         return None
 
     def _distance(self, y) -> float:
         if self.sub == "target":
-            return self.error(y)
+            return self.error()
         if self.sub == "route" and self.ways:
             return float(np.linalg.norm(y[self.model.groups[self.chain[self.k]]] - self.ways[0]))
-        return float(self.steps)  # touch: progress is the step count; the watchdog bounds it
+        return -self.touch_travel  # touch: moving into the face is progress; TOUCH_TRAVEL bounds it
 
     def _act(self, y, theta) -> np.ndarray:
         m, st = self.model, self.model.settings
         chain, k = self.chain, self.k
         tip = chain[k]
         ytip = y[m.groups[tip]]
-        beta = st.hand_step if tip == 0 else st.object_step
+        beta = self.hand_step if tip == 0 else self.object_step
+        if self.sub == "backoff":
+            d = self.ways[0] - y[m.groups[0]]
+            dist = float(np.linalg.norm(d))
+            return self.motion.step(y, theta, 0, d / max(dist, 1e-12) * min(self.hand_step, dist), keep=False).dtheta
         if self.sub == "target":
+            if tip == self.plan.group:
+                ytip = self._filter.x.copy()  # the estimate, not the noisy reading
             d = np.array([self.plan.target[i] for i in m.groups[tip]]) - ytip
             dist = float(np.linalg.norm(d))
             if tip == 0 and self.ways is None:  # the hand alone: around the objects it could touch
@@ -192,7 +314,11 @@ class Controller:
                 d = self.ways[0] - ytip
                 dist = float(np.linalg.norm(d))
             step = d / max(dist, 1e-12) * min(beta, dist)  # Alg. II (c)-i
-            return self.motion.step(y, theta, tip, step, anchors=self.anchors).dtheta
+            r = self.motion.step(y, theta, tip, step, anchors=self.anchors, chain=self.chain,
+                                 allow_touch=self._in_the_way(y, tip, ytip + d) if tip != 0 else frozenset())
+            if tip == self.plan.group:
+                self._cmd = r.dy[tip]
+            return r.dtheta
         v = self.plan.via_points[k]
         b = m.boundary_between(tip, chain[k + 1])
         # Alg. II (b): the via point moves with the object it is on (k† from the current y)
@@ -201,23 +327,41 @@ class Controller:
         if self.sub == "route":
             if self.ways is None:
                 if tip == 0:
-                    self.ways = route(m, ytip, point + STAGING * n, object_disc(m, b, y),
-                                      region=contact_region(m, b, y))
+                    self.ways = route(m, ytip, staging_point(m, b, y, point, n, STAGING), obstacles(m, y))
                 else:
                     self.ways = [point + STAGING * n]
             d = self.ways[0] - ytip
             dist = float(np.linalg.norm(d))
-            if dist < (0.01 if tip == 0 else 0.003):
+            # an object cannot be pulled back: one that passed its staging point is there
+            passed = tip != 0 and len(self.ways) == 1 and float(d @ n) >= 0
+            if dist < (0.01 if tip == 0 else 0.003) or passed:
                 self.ways = self.ways[1:]
                 self.best, self.since = np.inf, 0
                 if not self.ways:
                     self.sub = "touch"
                     self._touch_n = n
+                    self._touch_from = float(np.linalg.norm(ytip - point))  # the staging point's distance
             step = d / max(dist, 1e-12) * min(beta, dist)
-            return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors).dtheta
+            return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors, chain=self.chain).dtheta
         # touch: into the boundary until the next group moves
-        return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n,
+        self.touch_travel += 0.5 * beta
+        return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n, chain=self.chain,
                                 allow_touch=frozenset({chain[k + 1]}), anchors=self.anchors).dtheta
+
+    def _in_the_way(self, y, tip, goal) -> frozenset:
+        """The groups the tip must push along to reach ``goal``: those whose observed contact
+        with the tip, at their present position, lies between the tip and the goal."""
+        m = self.model
+        out = set()
+        now = y[m.groups[tip]]
+        for h in m.pushed_by(tip):
+            b = m.boundary_between(tip, h)
+            if b is None or m.map_between(tip, h) is None or b.contact_x is None or not len(b.contact_x):
+                continue
+            c = np.median(b.contacts_now(y[b.pushed_cols], m.map_between(tip, h)), axis=0)
+            if float((c - now) @ (np.asarray(goal) - c)) > 0:
+                out.add(h)
+        return frozenset(out)
 
     def _object_shift(self, b, y, v) -> np.ndarray:
         """How far the via point moved since planning because its object moved (III.11)."""
@@ -225,28 +369,10 @@ class Controller:
         delta = y[b.pushed_cols] - at_plan
         if not np.any(delta):
             return np.zeros(len(b.pusher_cols))
-        return self.model.maps[b.pushed].dlower_global(delta)
+        return self.model.map_between(b.pusher, b.pushed).dfollow(delta)
 
     def _hand_route(self, y, goal):
-        m = self.model
-        ways = [goal]
-        for h in m.pushed_by(0):
-            b = m.boundary_between(0, h)
-            if b is None or h not in m.maps:
-                continue
-            ways = route(m, y[m.groups[0]], goal, object_disc(m, b, y), margin=0.06)
-        return ways
-
-
-def _plain(v):
-    """``v`` with numpy arrays and scalars as lists and Python numbers, tuples as lists."""
-    if isinstance(v, dict):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    if hasattr(v, "tolist"):
-        return _plain(v.tolist())
-    return v
+        return route(self.model, y[self.model.groups[0]], goal, obstacles(self.model, y), margin=0.06)
 
 
 def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> dict:
@@ -298,3 +424,14 @@ def rollout(model, *, target, seed: int, scene=None, max_steps: int = 600) -> di
         "joint_trajectory": joints,
         "mode_trajectory": modes,
     }
+
+
+def _plain(v):
+    """``v`` with numpy arrays and scalars as lists and Python numbers, tuples as lists."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if hasattr(v, "tolist"):
+        return _plain(v.tolist())
+    return v

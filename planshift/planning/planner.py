@@ -9,13 +9,18 @@
    region R_τ†(g) (III.30) holds the target.  Where no cell with exactly
    those bins holds it, neighbouring bins are accepted (the reach of a push
    hardly depends on where in a 0.1 bin the object started; ours, labelled
-   ``reach_relaxed`` in the plan).
+   ``reach_relaxed`` in the plan).  Where no cell holds it, the reach is
+   extrapolated through the chain (DESIGN 12, :mod:`planshift.learning.reach_chain`):
+   the hand by the learned kinematics over the observed joint range; an object
+   as far as the hand can follow the chain in contact (``reach_extrapolated``).
+   τ† need not be in T as a whole when each of its transitions was observed.
 4. Via points: for every transition, the discrete boundary parameter is
    refined by a CasADi/IPOPT NLP — the shortest motion in the planning space
    to a point on F = 0, near the curve z(s) within the chosen cell of s.
 
 A target that cannot be reached is refused with a one-sentence reason, before
-any motion: :class:`planshift.errors.UnreachableTargetError`.
+any motion: :class:`planshift.errors.UnreachableTargetError`, whose ``kind`` tells
+"infeasible for the learned model" from "unexplored: learn with a larger budget".
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ import numpy as np
 from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
+from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
 from planshift.validation import finite_vector
 
 
@@ -44,9 +50,11 @@ class Plan:
     via_points: list[dict]
     predicted: list[dict]
     reach_relaxed: bool = False
-    reach_distance: float = 0.0
+    reach_distance: float | None = 0.0
     timings_ms: dict = field(default_factory=dict)
     bin_width: float = 0.1
+    reach_extrapolated: bool = False
+    chain: list[int] = field(default_factory=list)  # the groups pushed along, hand first
 
     def g_explained(self) -> list[dict]:
         """g† spelt out, one entry per transition: the boundary, the curve component and node of
@@ -76,6 +84,8 @@ class Plan:
             "predicted": self.predicted,
             "reach_relaxed": self.reach_relaxed,
             "reach_distance": self.reach_distance,
+            "reach_extrapolated": self.reach_extrapolated,
+            "chain": list(self.chain),
         }
 
     @classmethod
@@ -95,7 +105,9 @@ class Plan:
                        g=tuples(d["g"]), mode_sequence=[list(m) for m in d["mode_sequence"]],
                        via_points=[dict(v) for v in d["via_points"]], predicted=list(d["predicted"]),
                        reach_relaxed=bool(d.get("reach_relaxed", False)),
-                       reach_distance=float(d.get("reach_distance", 0.0)))
+                       reach_distance=None if d.get("reach_distance") is None else float(d["reach_distance"]),
+                       reach_extrapolated=bool(d.get("reach_extrapolated", False)),
+                       chain=[int(c) for c in d.get("chain", [])])
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InvalidInputError(f"not a plan's dictionary ({type(exc).__name__}: {exc})") from None
 
@@ -138,7 +150,8 @@ def plan(model, *, observation, joints, target) -> Plan:
     if None in owners:
         never = [i for i in idx if model.group_of(i) is None]
         raise UnreachableTargetError(f"{_names(never)} never moved during learning, so nothing is known to move "
-                                     + ("it" if len(never) == 1 else "them"))
+                                     + ("it" if len(never) == 1 else "them") + ": learn with a larger budget",
+                                     kind="unexplored")
     if len(owners) != 1:
         raise UnreachableTargetError(f"{_names(idx)} belong to different groups ({', '.join(map(str, sorted(owners)))}); "
                                      "a target must be one group")
@@ -146,11 +159,35 @@ def plan(model, *, observation, joints, target) -> Plan:
     if sorted(model.groups[group]) != idx:
         raise UnreachableTargetError(f"{_names(idx)} {'is' if len(idx) == 1 else 'are'} only part of group {group} "
                                      f"({_names(model.groups[group])}); give a value for each of its variables")
-    chain = model.chain(group)
-    tau = tuple(model.tip_mode(g) for g in chain)
-    if None in tau or tau not in model.reach.transitions:
-        raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed")
     goal = np.array([tgt[i] for i in model.groups[group]])
+    what = _target_text(model.groups[group], goal)
+    for c, v in zip(model.groups[group], goal):  # the scene's rails are input, like the arm's lengths
+        rail = _rail_of(model.scene, c)
+        if rail is not None and not rail[1] <= v <= rail[2]:
+            raise UnreachableTargetError(f"target {what} is beyond the end of {rail[0]}'s rail, which runs from "
+                                         f"{rail[1]:g} to {rail[2]:g}: nothing can move it there")
+    _check_stop(model, group, y[model.groups[group]], goal)
+    # the discovery's chain, or one through a direct push (planshift.learning.links), shortest first
+    errors = []
+    for chain in model.chains(group):
+        try:
+            return _plan_chain(model, y, tgt, group, goal, chain, t0)
+        except UnreachableTargetError as exc:
+            errors.append((chain == model.chain(group), exc))
+    raise next((e for primary, e in errors if primary), errors[0][1])
+
+
+def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
+    """Steps 2–3 and the via points along one chain from the hand to ``group``."""
+    import time
+
+    tau = model.chain_modes(chain)
+    if None in tau:
+        raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed: "
+                                     "learn with a larger budget", kind="unexplored")
+    if tau not in model.reach.transitions and not _links_observed(model, chain):
+        raise UnreachableTargetError(f"the mode sequence to move group {group} was never observed: "
+                                     "learn with a larger budget", kind="unexplored")
     # step 3: g† — bins of the current positions, boundary parameters whose R holds the target
     want_bins = tuple(bin_label(y[model.groups[h]], model.settings.bin_width) for h in chain[1:])
     best = None
@@ -162,16 +199,77 @@ def plan(model, *, observation, joints, target) -> Plan:
         score = (off, dist)
         if best is None or score < best[0]:
             best = (score, g, dist)
-    if best is None:
-        raise UnreachableTargetError(unreachable_reason(model, tau, group, goal))
-    (off, _), g, dist = best
+    if len(chain) == 1:  # the hand: reach from the learned kinematics (DESIGN 12)
+        inside = inside_object(model, y, goal)
+        if inside is not None:
+            raise UnreachableTargetError(f"target {_target_text(model.groups[group], goal)} for the hand lies "
+                                         f"inside group {inside} at its present position")
+        if best is None:
+            miss = hand_reach(model).residual(goal)
+            if miss > HAND_TOL:
+                raise UnreachableTargetError(
+                    f"target {_target_text(model.groups[group], goal)} is {miss:.3g} beyond what the learned "
+                    "kinematics of group 0 (the robot) reaches over the observed joint range")
     t1 = time.perf_counter()
+    g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
     via, predicted = _via_points(model, y, chain, g, goal)
+    for v in via:  # an object that pushes must not have to go past where it was seen stopped
+        if v["boundary"][0] != 0:
+            p = v["boundary"][0]
+            _check_stop(model, p, y[model.groups[p]], np.asarray(v["pusher_end"]), pushing=group)
+    if best is None and len(chain) > 1:
+        # outside the observed R: reachable when the hand can follow the whole chain in
+        # contact (DESIGN 12) — the via point of the first link was chosen for that
+        miss = float(via[0].get("end_outside_reach", 0.0))
+        if miss > HAND_TOL:
+            raise UnreachableTargetError(
+                f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
+                "kinematics reaches over the observed joint range, pushing along the chain")
     t2 = time.perf_counter()
+    if best is not None:
+        (off, _), dist = best[0], best[2]
+    else:  # how far past the observed data the target lies
+        off, dist = 0, min((float(np.min(np.linalg.norm(pts - goal, axis=1))) for _, pts in model.reach.cells_of(tau)),
+                           default=None)
     return Plan(target=tgt, group=group, target_mode=tau[-1], tau=tau, g=g,
                 mode_sequence=[model.mode_groups(m) for m in tau], via_points=via, predicted=predicted,
-                reach_relaxed=off > 0, reach_distance=round(dist, 5), bin_width=model.settings.bin_width,
+                reach_relaxed=off > 0, reach_distance=None if dist is None else round(dist, 5),
+                reach_extrapolated=best is None, chain=list(chain),
                 timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
+
+
+#: a target this far past where a group was seen stopped is refused
+STOP_TOL = 0.02
+
+
+def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing: int | None = None) -> None:
+    """Refuse when reaching ``goal`` takes 1-D ``group`` past where it was seen stopped pushed that way."""
+    stops = getattr(model.reach, "stops", None)
+    if not stops or len(goal) != 1:
+        return
+    sign = 1.0 if float(goal[0] - now[0]) > 0 else -1.0
+    stop = model.reach.stop(group, sign)
+    if stop is not None and sign * (float(goal[0]) - stop) > STOP_TOL:
+        if pushing is None:
+            msg = f"target {_target_text(model.groups[group], goal)} lies past {stop:.3f}"
+        else:
+            msg = f"moving group {pushing} there needs group {group} at {float(goal[0]):.3f}, past {stop:.3f}"
+        raise UnreachableTargetError(f"{msg}, where group {group} was seen stopped when pushed that way "
+                                     "(the end of its travel)")
+
+
+def _links_observed(model, chain) -> bool:
+    """Every transition of the chain was seen, in some episode (a boundary with contacts).
+
+    T (III.26) keeps whole sequences; under noise a mode seen a few times may have been
+    entered only after a spurious step, so its sequence is missing from T although each
+    of its transitions was observed.  Consistent with the chain, they still make τ (ours).
+    """
+    for pusher, pushed in zip(chain, chain[1:]):
+        b = model.boundary_between(pusher, pushed)
+        if b is None or b.contact_x is None or not len(b.contact_x) or model.map_between(pusher, pushed) is None:
+            return False
+    return True
 
 
 def _fmt(v) -> str:
@@ -205,40 +303,6 @@ def _rail_of(scene, col: int):
     return None
 
 
-def unreachable_reason(model, tau, group: int, goal) -> str:
-    """Why no reachable region (III.30) of ``tau`` holds ``goal``, in one sentence with the values.
-
-    A rail limit of the scene first; then, for a one-dimensional group, where pushing took it during
-    learning (the target lies behind it); otherwise the nearest point reached and its distance.
-    """
-    cols = list(model.groups[group])
-    goal = np.asarray(goal, float).reshape(-1)
-    what = _target_text(cols, goal)
-    who = f"group {group}" + (" (the robot)" if model.pusher_of(group) is None else "")
-    for c, v in zip(cols, goal):
-        rail = _rail_of(model.scene, c)
-        if rail is not None and not rail[1] <= v <= rail[2]:
-            return (f"target {what} is beyond the end of {rail[0]}'s rail, which runs from {rail[1]:g} to "
-                    f"{rail[2]:g}: nothing can move it there")
-    cells = [pts for _, pts in model.reach.cells_of(tau)]
-    if not cells:
-        return f"target {what}: {who} was never moved by the mode sequence {list(tau)} during learning"
-    pts = np.vstack(cells)
-    d = np.linalg.norm(pts - goal, axis=1)
-    near = pts[int(np.argmin(d))]
-    r = model.reach.radius[group]
-    if len(cols) == 1:
-        lo, hi = float(pts.min()), float(pts.max())
-        if goal[0] > hi + r or goal[0] < lo - r:
-            how = "pushing" if model.pusher_of(group) is not None else "moving"
-            return (f"target {what} lies behind where {how} can take {who}: during learning it was moved only "
-                    f"between {lo:.3f} and {hi:.3f}, so the nearest reachable value is {float(near[0]):.3f}")
-        return (f"target {what} lies in a gap of where {who} was moved during learning: the nearest value "
-                f"reached is {float(near[0]):.3f}, more than the reach radius {r:g} away")
-    return (f"target {what} is outside every region {who} reached during learning: the nearest point reached is "
-            f"({', '.join(f'{x:.3f}' for x in near)}), {float(d.min()):.3f} away")
-
-
 def _via_points(model, y, chain, g, goal):
     """Via points from the top of the chain down (Alg. II (b), our choice of face).
 
@@ -254,15 +318,27 @@ def _via_points(model, y, chain, g, goal):
     for k in range(len(links) - 1, -1, -1):
         pusher, pushed = links[k]
         b = model.boundary_between(pusher, pushed)
-        if b is None or b.contact_x is None or not len(b.contact_x) or pushed not in model.maps:
-            raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}")
+        if b is None or b.contact_x is None or not len(b.contact_x) or model.map_between(pusher, pushed) is None:
+            raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}: "
+                                         "learn with a larger budget", kind="unexplored")
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
-        point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
+        try:
+            point, info = via_point(model, b, y, s_label, y[b.pusher_cols], want, pushed_total=total)
+        except UnreachableTargetError as exc:
+            if k != len(links) - 1 or exc.kind != "unexplored" or len(b.pushed_cols) != 1:
+                raise
+            way = "down" if want[0] > 0 else "up"
+            raise UnreachableTargetError(
+                f"target {_target_text(b.pushed_cols, goal)} lies behind where pushing can take group {pushed}: "
+                f"it was only ever pushed {way} from where it is ({float(y[b.pushed_cols][0]):.3f}): "
+                "learn with a larger budget", kind="unexplored") from None
+        gmap = model.map_between(pusher, pushed)
+        info["pusher_end"] = (point + gmap.dfollow(total)).tolist()
         points[k] = (point, info)
         nxt_goal = point
         # the pusher travels to its via point, then along with everything it pushes (III.11)
-        total = (point - y[b.pusher_cols]) + model.maps[pushed].dlower_global(total)
+        total = (point - y[b.pusher_cols]) + gmap.dfollow(total)
     via, predicted = [], []
     for k, (pusher, pushed) in enumerate(links):
         point, info = points[k]
@@ -270,11 +346,11 @@ def _via_points(model, y, chain, g, goal):
         # of another group and dimension: it is not where the next group starts)
         start = y[model.groups[pusher]]
         via.append({"boundary": [pusher, pushed], "point": point.tolist(), **info})
-        predicted.append({"mode": model.mode_groups(model.tip_mode(pusher)), "group": pusher,
+        predicted.append({"mode": chain[: k + 1], "group": pusher,
                           "from": start.tolist(), "to": point.tolist(),
                           "length": float(np.linalg.norm(point - start))})
     tip = chain[-1]
-    predicted.append({"mode": model.mode_groups(model.tip_mode(tip)), "group": tip,
+    predicted.append({"mode": list(chain), "group": tip,
                       "from": y[model.groups[tip]].tolist(), "to": np.asarray(goal).tolist(),
                       "length": float(np.linalg.norm(np.asarray(goal) - y[model.groups[tip]]))})
     return via, predicted
@@ -291,12 +367,13 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     push normal only.
     """
     y_pushed = y[b.pushed_cols]
-    gmap = model.maps[b.pushed]
+    gmap = model.map_between(b.pusher, b.pushed)
     seen = b.contacts_now(y_pushed, gmap)
     signs = np.sign(b.contact_dv)
     match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
     if not np.any(match):
-        raise UnreachableTargetError("no push in the needed direction was ever observed")
+        raise UnreachableTargetError(f"no push in the needed direction was ever observed for group {b.pushed}: "
+                                     "learn with a larger budget", kind="unexplored")
     n_out = b.push_normal(gmap, np.sign(want) if np.any(want) else signs[match][0])
     u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
     straight = np.abs(u @ -n_out) > 0.9 if seen.shape[1] > 1 else np.ones(len(seen), bool)
@@ -311,22 +388,31 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         c_l = 0.5 * (lo + hi)
         # "inside the reachable region" (DESIGN 10): where the pusher ends after the whole
         # push must be a place it has reached; among those, the face's middle
-        best = None
-        for l in np.linspace(lo, hi, 9):
-            q = c_n * n_out + l * lat
-            miss = 0.0
-            if pushed_total is not None and b.pusher == 0:
-                end = q + gmap.dlower_global(pushed_total)
-                miss = max(0.0, model.reach.distance((model.tip_mode(0),), (), end) - model.reach.radius[0])
-            score = (round(miss, 3), abs(l - c_l))
-            if best is None or score < best[0]:
-                best = (score, q)
-        p0 = best[1]
-        info_reach = best[0][0]
+        # candidates from the middle out: the first one whose whole push the hand can follow
+        # is the best; if none can, the one that misses least
+        lats = sorted(np.linspace(lo, hi, 9), key=lambda v: abs(v - c_l))
+        qs = [c_n * n_out + v * lat for v in lats]
+        best = (qs[0], 0.0)
+        if pushed_total is not None and b.pusher == 0:
+            hr = hand_reach(model)
+            shift = gmap.dfollow(pushed_total)
+            ends = hr.solve_many(np.array([q + shift for q in qs]))[1]  # the path's end first: cheap
+            best = (qs[int(np.argmin(ends))], float(np.min(ends)))
+            for q, end in zip(qs, ends):
+                if end > HAND_TOL:
+                    continue
+                miss = float(np.max(hr.solve_many(hr.path_points(q, q + shift, spacing=0.05))[1]))
+                if miss <= HAND_TOL:
+                    best = (q, miss)
+                    break
+                if best[1] > HAND_TOL and miss < best[1]:
+                    best = (q, miss)
+        p0, info_reach = best
     else:
         p0 = np.median(cand, axis=0)
         info_reach = 0.0
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
+            "direction": np.sign(want).tolist(),
             "contacts": int(len(cand)), "end_outside_reach": info_reach}
     try:
         p = _project(model, b, p0, y_pushed, n_out)
