@@ -42,7 +42,7 @@ _LAZY = {
     "babble": "planshift.world.babble",
     "Log": "planshift.world.babble",
     "learn": "planshift.learning.protocol",
-    "Budget": "planshift.learning.protocol",
+    "Budget": "planshift.learning.budget",
     "Model": "planshift.learning.model",
     "plan": "planshift.planning.planner",
     "Plan": "planshift.planning.planner",

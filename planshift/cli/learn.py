@@ -23,13 +23,13 @@ def _budget(text: str | None) -> dict | None:
 
 
 def _cmd_learn(args: argparse.Namespace) -> int:
+    from planshift.learning.budget import Budget
+
+    budget = _budget(args.budget)
+    Budget.parse(budget)  # a bad budget is told before anything runs, or is imported
     from planshift.learning.protocol import learn
     from planshift.world.babble import Log
 
-    from planshift.learning.protocol import Budget
-
-    budget = _budget(args.budget)
-    Budget.parse(budget)  # a bad budget is told before anything runs
     if args.out:
         writable_path(args.out)  # before minutes of learning, not after
     log = None
@@ -67,7 +67,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _budget_help() -> str:
-    from planshift.learning.protocol import Budget
+    from planshift.learning.budget import Budget
 
     keys = ", ".join(f"{k} (default {getattr(Budget(), k)}, {lo}..{hi})" for k, (lo, hi) in Budget.LIMITS.items())
     return f"JSON object of steps per phase; keys: {keys}"

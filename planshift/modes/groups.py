@@ -46,7 +46,6 @@ set of *groups* with a moving variable (:mod:`planshift.modes.labels`):
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
 
 from planshift.errors import InvalidInputError, ModelFormatError
 from planshift.modes.noise import chi2_threshold, step_threshold
@@ -59,6 +58,8 @@ def binomial_interval(k: int, n: int, confidence: float) -> tuple[float, float]:
     """Two-sided Clopper–Pearson interval of a rate from k successes in n trials."""
     if n <= 0:
         return 0.0, 1.0
+    from scipy import stats  # here, not at import: scipy.stats costs ~1 s, and loading a model needs none of it
+
     a = (1.0 - confidence) / 2.0
     lo = 0.0 if k <= 0 else float(stats.beta.ppf(a, k, n - k + 1))
     hi = 1.0 if k >= n else float(stats.beta.ppf(1.0 - a, k + 1, n - k))

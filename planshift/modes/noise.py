@@ -45,7 +45,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy import stats
 
 from planshift.errors import InvalidInputError, ModelFormatError
 from planshift.modes.records import StepRecords
@@ -104,6 +103,8 @@ def robust_noise_scale(y_still, *, pool: bool = True, pool_pvalue: float = 1e-3)
         kept.append(rj)
     live = [j for j in range(y.shape[1]) if kept[j] is not None and scale[j] > 0]
     if pool and len(live) >= 2:
+        from scipy import stats  # lazily: see binomial_interval in groups.py
+
         samples = [kept[j] for j in live]
         p = stats.levene(*samples, center="median").pvalue
         if np.isfinite(p) and p > pool_pvalue:
@@ -121,6 +122,8 @@ def step_threshold(sigma: np.ndarray, factor: float, floor: float) -> np.ndarray
 @lru_cache(maxsize=None)
 def chi2_threshold(factor: float, d: int) -> float:
     """Threshold of the χ² test on a d-variable displacement with the false-alarm rate of a k-σ test."""
+    from scipy import stats
+
     return float(stats.chi2.isf(2.0 * stats.norm.sf(factor), d))
 
 
