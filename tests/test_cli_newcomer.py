@@ -54,13 +54,10 @@ def one_sentence(r) -> str:
 
 
 @pytest.fixture(scope="module")
-def model_file(tmp_path_factory):
-    """The paper model (default budget, seed 0): hand, box and disc, so that chains of three are planned."""
-    from planshift.learning.protocol import learn
-
-    path = tmp_path_factory.mktemp("m") / "model.npz"
-    learn("paper", seed=0).save(path)
-    return path
+def model_file(paper_model_path):
+    """The paper model (default budget, learn seed 0, shared with the session): hand, box and disc,
+    so that chains of three are planned."""
+    return paper_model_path
 
 
 # -- help ---------------------------------------------------------------------------------------

@@ -20,10 +20,8 @@ FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "-
 
 
 @pytest.fixture(scope="module")
-def model():
-    from planshift.learning.protocol import learn
-
-    return learn("paper", seed=0)
+def model(paper_model):
+    return paper_model  # the session's paper model (learn seed 0); the tests only read it
 
 
 @pytest.fixture(scope="module")
