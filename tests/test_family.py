@@ -64,7 +64,11 @@ class _TrueReach:
             j = np.stack([-np.cumsum(sx[:, ::-1], axis=1)[:, ::-1], np.cumsum(cx[:, ::-1], axis=1)[:, ::-1]], axis=1)
             jjt = j @ np.transpose(j, (0, 2, 1)) + 1e-4 * np.eye(2)
             step = np.einsum("nij,nj->ni", np.transpose(j, (0, 2, 1)), np.linalg.solve(jjt, err[:, :, None])[:, :, 0])
-            th = np.clip(th + step, self.lo, self.hi)
+            new = np.clip(th + step, self.lo, self.hi)
+            done = np.max(np.abs(new - th)) < 1e-12  # converged, or held by the limits: nothing changes after
+            th = new
+            if done:
+                break
         return float(np.min(np.linalg.norm(goal - forward(self.scene, th), axis=1)))
 
 
@@ -89,7 +93,13 @@ def _contacts(scene, k, q, lower_face_only=False, n=25):
 
 @functools.lru_cache(maxsize=None)
 def _check_seed(seed):
-    return _check_scene(random_scene(seed))
+    return _check_scene(_scene(seed))
+
+
+@functools.lru_cache(maxsize=None)
+def _scene(seed):
+    """random_scene(seed), drawn once per seed here (each draw builds the oracle's workspace: seconds)."""
+    return random_scene(seed)
 
 
 def _check_scene(scene):
@@ -146,10 +156,10 @@ def test_family_scenes_are_well_formed(seed):
 def test_many_family_scenes_are_well_formed_and_some_need_a_tool():
     tools, kinds = [], set()
     for seed in MANY_SEEDS:
-        s = random_scene(seed)
+        s = _scene(seed)
         tools.append(_check_seed(seed))
         kinds.add((s.arm.n_joints, len(s.objects), tuple(o.shape.kind for o in s.objects)))
-    multi = [t for t, seed in zip(tools, MANY_SEEDS) if len(random_scene(seed).objects) >= 2]
+    multi = [t for t, seed in zip(tools, MANY_SEEDS) if len(_scene(seed).objects) >= 2]
     assert 0.25 * len(multi) <= sum(multi) <= 0.75 * len(multi), "tool and non-tool scenes both occur"
     assert len(kinds) >= 20
 
@@ -157,7 +167,7 @@ def test_many_family_scenes_are_well_formed_and_some_need_a_tool():
 def test_the_tool_property_occurs_and_does_not_always_occur():
     from planshift.world.family import is_tool_scene
 
-    flags = {seed: is_tool_scene(random_scene(seed)) for seed in range(3, 9)}  # 2 or 3 objects each
+    flags = {seed: is_tool_scene(_scene(seed)) for seed in range(3, 9)}  # 2 or 3 objects each
     assert any(flags.values()) and not all(flags.values())
     for seed, tool in flags.items():
         assert _check_seed(seed) == tool
@@ -165,7 +175,7 @@ def test_the_tool_property_occurs_and_does_not_always_occur():
 
 def test_the_family_is_deterministic_and_varied():
     assert random_scene(7) == random_scene(7)
-    scenes = [random_scene(s) for s in range(6)]
+    scenes = [_scene(s) for s in range(6)]
     assert len({json.dumps(s.model_dump()) for s in scenes}) == 6
     assert {s.arm.n_joints for s in scenes} == {2, 3, 4}
     assert {len(s.objects) for s in scenes} == {1, 2}
@@ -181,7 +191,7 @@ def test_bad_seeds_are_refused(bad):
 def test_cli_scene_random_prints_the_scene():
     out = subprocess.run([sys.executable, "-m", "planshift", "scene", "random", "--seed", "4"],
                          capture_output=True, text=True, check=True)
-    assert parse_scene(json.loads(out.stdout)) == random_scene(4)
+    assert parse_scene(json.loads(out.stdout)) == _scene(4)
     bad = subprocess.run([sys.executable, "-m", "planshift", "scene", "random", "--seed", "-2"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
@@ -197,7 +207,7 @@ def test_babbling_a_family_scene_pushes_the_first_object_about_as_often_as_on_th
     paper = moved("paper", 2)
     assert paper > 30
     for seed in FAST_SEEDS:
-        s = random_scene(seed)
+        s = _scene(seed)
         count = moved(s, s.observation_labels().index("object1.q"))
         assert count >= paper / 3, f"scene {seed}: object1 moved in {count} steps, the paper's box in {paper}"
 
