@@ -40,11 +40,15 @@ servers:
 	  echo "==> installing postgresql and redis-server from Debian for the service's tests (apt-get; needs root)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql redis-server >/dev/null; }
 
+# -n 2: the suite on two cores (pytest-xdist), a file per worker at a time (--dist loadfile keeps a
+# module's fixtures, such as a learned model, in one process); each worker starts its own servers
+TEST_JOBS ?= 2
+
 test: $(STAMP) browser servers
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 test-fast: $(STAMP) browser servers
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python bench/sim_throughput.py
