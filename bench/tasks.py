@@ -84,7 +84,9 @@ def cache_dir() -> Path:
 
 def cache_path(seed: int, src: str | None = None, noise: float | None = None) -> Path:
     tag = "" if noise is None else f"-noise{noise:g}"
-    return cache_dir() / f"paper{tag}-seed{seed}-{src or source_hash()}.npz"
+    # PLANSHIFT_BENCH_SRC pins the models to one code version's, so a planning change is timed on
+    # the very models its predecessor planned on (a before/after on the same data).
+    return cache_dir() / f"paper{tag}-seed{seed}-{src or os.environ.get('PLANSHIFT_BENCH_SRC') or source_hash()}.npz"
 
 
 def paper_scene(noise: float | None = None):

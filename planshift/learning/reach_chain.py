@@ -74,27 +74,54 @@ class HandReach:
         the points left outside from the next nearest ones (a bound can stall one start)."""
         P = np.atleast_2d(np.asarray(points, float))
         _, idx = self.tree.query(P, k=4)
-        th, r = self._gauss_newton(P, self.theta[idx[:, 0]], iterations)
+        th, r, moving = self._gauss_newton(P, self.theta[idx[:, 0]], iterations)
         for k in range(1, idx.shape[1]):
-            bad = np.flatnonzero(r > HAND_TOL)
+            # a point left outside is started again only where a bound held it or it was still
+            # improving: one that came to rest inside the range is at the nearest the map gets
+            held = np.any((th <= self.lo + 1e-9) | (th >= self.hi - 1e-9), axis=1) | moving
+            bad = np.flatnonzero((r > HAND_TOL) & held)
             if not len(bad):
                 break
-            th2, r2 = self._gauss_newton(P[bad], self.theta[idx[bad, k]], iterations)
+            th2, r2, mv2 = self._gauss_newton(P[bad], self.theta[idx[bad, k]], iterations)
             better = r2 < r[bad]
-            th[bad[better]], r[bad[better]] = th2[better], r2[better]
+            th[bad[better]], r[bad[better]], moving[bad[better]] = th2[better], r2[better], mv2[better]
         return th, r
 
     def _gauss_newton(self, P, th, iterations):
+        """Projected damped Gauss–Newton, each point on its own: a point stops once it is on
+        the map (residual < 1e-7), its step is below 1e-9 rad or its residual stops falling
+        (a bound or the edge of the reach holds it), so one far point does not keep the
+        others iterating.  The map and its Jacobian come from one evaluation of the basis
+        per iteration.  Returns (θ, residual, still improving after ``iterations``)."""
         th = th.copy()
+        f, J = self._eval(th)
+        active = np.arange(len(P))
         for _ in range(iterations):
-            e = P - self.kin.predict(th)
-            if float(np.max(np.linalg.norm(e, axis=1))) < 1e-7:
+            e = P[active] - f[active]
+            keep = np.linalg.norm(e, axis=1) >= 1e-7
+            active, e = active[keep], e[keep]
+            if not len(active):
                 break
-            J = self.kin.jacobian(th)                                  # (N, 2, n)
-            A = J @ np.transpose(J, (0, 2, 1)) + 1e-6 * np.eye(J.shape[1])
-            step = np.einsum("kdn,kd->kn", J, np.linalg.solve(A, e[..., None])[..., 0])
-            th = np.clip(th + step, self.lo, self.hi)
-        return th, np.linalg.norm(P - self.kin.predict(th), axis=1)
+            Ja = J[active]                                             # (N, 2, n)
+            A = Ja @ np.transpose(Ja, (0, 2, 1)) + 1e-6 * np.eye(Ja.shape[1])
+            step = np.einsum("kdn,kd->kn", Ja, np.linalg.solve(A, e[..., None])[..., 0])
+            new = np.clip(th[active] + step, self.lo, self.hi)
+            moved = np.max(np.abs(new - th[active]), axis=1) > 1e-9
+            th[active] = new
+            f_new, J[active] = self._eval(new)
+            # a point whose residual no longer falls (by 1e-7) has converged off the map
+            gained = np.linalg.norm(e, axis=1) - np.linalg.norm(P[active] - f_new, axis=1) > 1e-7
+            f[active] = f_new
+            active = active[moved & gained]
+        still = np.zeros(len(P), bool)
+        still[active] = True
+        return th, np.linalg.norm(P - f, axis=1), still
+
+    def _eval(self, th):
+        """The kinematic map and its Jacobian (N, 2, n) at θ, without the public methods' input
+        checks (θ here is always finite and in shape)."""
+        phi, d = self.kin._features(th, deriv=True)
+        return phi @ self.kin.W_, np.einsum("knp,pd->kdn", d, self.kin.W_)
 
     def residual(self, point) -> float:
         """How far ``point`` lies outside the hand's reach (below HAND_TOL: reachable)."""
