@@ -175,7 +175,7 @@ class Model:
     def from_bytes(cls, data: bytes) -> "Model":
         t = modelio.loads(data)
         try:
-            return cls(
+            model = cls(
                 scene=parse_scene(t["scene"]),
                 seed=int(t["seed"]),
                 settings=Settings.from_tree(t["settings"]),
@@ -193,6 +193,31 @@ class Model:
             raise
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise ModelFormatError(f"model file is incomplete or inconsistent: {exc}") from None
+        return model.prepare()
+
+    def prepare(self) -> "Model":
+        """Build the planner's per-model caches now, so that the first plan costs what a later one does.
+
+        They are the hand's reach (a sample of the observed joint range through the learned
+        kinematics and its KD-tree, :func:`planshift.learning.reach_chain.hand_reach`) and, for
+        every object the hand pushes, the hand positions seen moving freely beside it
+        (:func:`planshift.planning.approach.free_hand_base`).  :meth:`from_bytes` (and so
+        :meth:`load`) calls it; a model straight from ``learn`` builds them on first use.
+
+        Returns
+        -------
+        self
+        """
+        from planshift.learning.reach_chain import hand_reach
+        from planshift.planning.approach import free_hand_base
+
+        if self.kin is not None and getattr(self.kin, "theta_min_", None) is not None:
+            hand_reach(self)
+        for h in self.pushed_by(0):
+            b = self.boundary_between(0, h)
+            if b is not None and self.map_between(0, h) is not None:
+                free_hand_base(self, b)
+        return self
 
     def save(self, path) -> None:
         """Write atomically (temp file, fsync, rename), so a crash never leaves half a model."""

@@ -42,8 +42,8 @@ class GroupMap(PushMap):
     line; otherwise — faces, a 1-D pusher, too few pushes — P⁺ is.
     """
 
-    def fit(self, x, du, dv) -> "GroupMap":
-        super().fit(x, du, dv)
+    def fit(self, x, du, dv, *, bandwidth: float | None = None) -> "GroupMap":
+        super().fit(x, du, dv, bandwidth=bandwidth)
         X, dv = np.asarray(x, float), np.asarray(dv, float)
         self.follow_ = np.linalg.pinv(self.P_global_)  # P⁺: the fallback
         if self.d_j_ == 1 and self.d_i_ == 2 and len(X) >= 20 and float(np.ptp(X[:, 2])) > 0.05:

@@ -78,10 +78,12 @@ class PushMap:
         self.bandwidths, self.prior, self.damping = tuple(bw.tolist()), prior, damping
         self.X_: np.ndarray | None = None
 
-    def fit(self, x, du, dv) -> "PushMap":
+    def fit(self, x, du, dv, *, bandwidth: float | None = None) -> "PushMap":
         """Fit on contexts ``x`` (N, d_i + d_j), pusher steps ``du`` (N, d_i), pushed steps ``dv`` (N, d_j).
 
-        ``x`` is the configuration before the step: [y(i)(t−1); y(j)(t−1)].
+        ``x`` is the configuration before the step: [y(i)(t−1); y(j)(t−1)].  ``bandwidth``, if
+        given, is the kernel width the leave-one-out choice made on this very data before (a
+        model file stores it): the choice is deterministic, so it is not made again on load.
 
         Returns
         -------
@@ -108,7 +110,7 @@ class PushMap:
         self.Z_ = (X - self.x_mean_) / self.x_scale_
         self.u2_ = float(np.mean(np.sum(du**2, axis=1))) or 1.0
         self.P_global_, self.scale_ = robust_linear(du, dv)       # (d_j, d_i), residual scale
-        self.bandwidth_ = self._select_bandwidth()
+        self.bandwidth_ = self._select_bandwidth() if bandwidth is None else float(bandwidth)
         res = dv - np.einsum("nji,ni->nj", self._local_P(self.Z_, self.bandwidth_), du)
         self.rmse_ = float(np.sqrt(np.mean(res**2)))
         return self
@@ -236,7 +238,9 @@ class PushMap:
                 raise ModelFormatError("not a PushMap of format version 1")
             p = np.asarray(a["params"], float)
             pm = cls(bandwidths=np.asarray(a["bandwidths"], float), prior=float(p[0]), damping=float(p[1]))
-            pm.fit(a["X"], a["du"], a["dv"])
+            if not float(p[2]) > 0:  # NaN or not positive: not a width the choice can have made
+                raise ModelFormatError(f"not a valid PushMap: kernel width {float(p[2])!r}")
+            pm.fit(a["X"], a["du"], a["dv"], bandwidth=float(p[2]))
             return pm
         except ModelFormatError:
             raise

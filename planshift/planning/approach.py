@@ -86,17 +86,27 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
 
 def _free_hand(model, b, y: np.ndarray) -> np.ndarray:
     """Hand positions of the lower mode (the hand moving, the object not), moved to the object's present value."""
+    gmap = model.map_between(b.pusher, b.pushed)
+    return free_hand_base(model, b) + gmap.dfollow(y[b.pushed_cols])
+
+
+def free_hand_base(model, b) -> np.ndarray:
+    """The lower mode's hand positions less the mapping's carry of their object value (cached on ``b``).
+
+    dfollow is linear: hand + F(q_now − q) = (hand − Fq) + Fq_now, so the part without q_now is
+    computed once per boundary and mapping (:meth:`planshift.learning.model.Model.prepare`).
+    """
     key = "_free_hand"
     cached = getattr(b, key, None)
     gmap = model.map_between(b.pusher, b.pushed)
     if cached is None or cached[0] is not gmap:
         data = model.discovery.mode_data(b.lower)["y"]
         hand, q = data[:, b.pusher_cols], data[:, b.pushed_cols]
-        # dfollow is linear: hand + F(q_now − q) = (hand − Fq) + Fq_now
-        base = hand - np.array([gmap.dfollow(v) for v in q]) if len(q) else np.empty((0, len(b.pusher_cols)))
+        base = hand - q @ np.asarray(gmap.follow_, float).T if len(q) and getattr(gmap, "follow_", None) is not None \
+            else (hand - np.array([gmap.dfollow(v) for v in q]) if len(q) else np.empty((0, len(b.pusher_cols))))
         cached = (gmap, base)
         setattr(b, key, cached)
-    return cached[1] + gmap.dfollow(y[b.pushed_cols])
+    return cached[1]
 
 
 def staging_point(model, b, y: np.ndarray, point, normal, distance: float) -> np.ndarray:
