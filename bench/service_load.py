@@ -1,32 +1,42 @@
-"""Load on the planshift service: concurrent plan requests from several clients for a bounded time.
+"""Load on the planshift service against its floor: concurrent plan requests for a bounded time.
 
-    python bench/service_load.py                       # learn a small model, then 4 clients x 10 s
-    python bench/service_load.py --clients 8 --duration 30
+    python bench/service_load.py                       # learn a model, then 1 and 8 clients x 10 s, service and floor
+    python bench/service_load.py --clients 4 --duration 30
     python bench/service_load.py --data-dir D --model-id mdl_...   # reuse a learned model
     python bench/service_load.py --replicas 2          # the scale-out form: 1 vs 2 replicas, 1 vs 2 workers
+
+Starts the real service (``python -m service`` under uvicorn) on a free loopback port, learns one
+model through the API (unless ``--model-id`` is given), and for each client count of ``--clients``
+runs that many threads, each with its own keep-alive connection, sending ``POST
+/v1/models/{id}/plans`` back to back for ``--duration`` seconds — first against the service, then
+against the **floor** (``bench/floor_app.py``: a minimal FastAPI app with that one POST route under
+the same uvicorn settings, doing no work) with the same client loop, in the same run.  Each thread
+sends ``--warm`` requests before the clock starts (connection set-up, first imports, the model's
+first use are not throughput).  The start states are the world's reset states for seeds 0..15, the
+targets the paper's Task 1 (hand to [1.3, 0.6]) and Task 2 (box to 0.5).
+
+Prints one JSON line per client count: for the service and the floor ``requests``, ``errors``
+(anything but 201), ``rps``, ``p50_ms``, ``p99_ms``, ``cpu_s`` (the server process's CPU time
+over the window) beside ``duration_s``, and the ratios ``rps_ratio`` (service / floor) and
+``p99_ratio``.  Then one line with the **first-request latencies** on their own:
+``first_plan_after_ready_ms`` (the first plan the moment the learn job reports success) and
+``first_plan_after_restart_ms`` (the first plan after the service is stopped and started again on
+the same data), beside the warm p50 of one client.
 
 ``--replicas N`` starts a real PostgreSQL and redis-server (the Debian packages' binaries, as the
 tests do) and measures the queue form: learn-job throughput with 1 worker, then with N workers
 (``--jobs`` learn jobs each, all submitted at once), and plan throughput against 1 replica, then
 against N replicas (the clients spread over them). It prints one JSON line with each figure,
 ``cpu_s`` of the service's processes beside the wall time, the ratios N/1 of throughput and of
-throughput per CPU second, and the load average (on a shared machine, more processes only help when
-there are idle cores).
-
-Starts the real service (``python -m service`` under uvicorn) on a free loopback port, learns one
-model through the API (unless ``--model-id`` is given), then runs ``--clients`` threads, each with its
-own HTTP connection, sending ``POST /v1/models/{id}/plans`` back to back for ``--duration`` seconds.
-The start states are the world's reset states for seeds 0..15 (computed with the library's DART
-world), the targets the paper's Task 1 (hand to [1.3, 0.6]) and Task 2 (box to 0.5).
-
-Prints one JSON line: ``requests``, ``errors`` (anything but 201), ``rps``, ``p50_ms``, ``p99_ms``,
-plus ``clients``, ``duration_s``, ``statuses`` and ``learn_s``.
+throughput per CPU second, the first plan on a replica after the model became ready, and the load
+average (on a shared machine, more processes only help when there are idle cores).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -40,7 +50,7 @@ sys.path.insert(0, str(ROOT))
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
-from service.testing import LiveServer, LiveWorker, PostgresServer, RedisServer  # noqa: E402
+from service.testing import LiveServer, LiveWorker, PostgresServer, RedisServer, free_port  # noqa: E402
 
 TARGETS = [{"0": 1.3, "1": 0.6}, {"2": 0.5}]
 
@@ -73,7 +83,25 @@ def learn(url: str, budget: dict | None, timeout: float = 900) -> tuple[str, flo
             time.sleep(0.5)
 
 
-def run_load(url: str | list[str], model_id: str, clients: int, duration: float) -> dict:
+def plan_body(i: int, states) -> dict:
+    obs, joints = states[i % len(states)]
+    return {"observation": obs, "joints": joints, "target": TARGETS[i % len(TARGETS)]}
+
+
+def first_plan_ms(url: str, model_id: str) -> float:
+    """Latency of one plan request on a fresh connection (the first after a restart or a model's readiness)."""
+    body = plan_body(0, start_states(1))
+    with httpx.Client(base_url=url, timeout=120) as c:
+        c.get("/healthz")
+        t = time.perf_counter()
+        r = c.post(f"/v1/models/{model_id}/plans", json=body)
+        ms = 1e3 * (time.perf_counter() - t)
+    if r.status_code != 201:
+        raise SystemExit(f"the first plan answered {r.status_code}: {r.text[:200]}")
+    return round(ms, 2)
+
+
+def run_load(url: str | list[str], model_id: str, clients: int, duration: float, warm: int = 0) -> dict:
     states = start_states()
     latencies: list[list[float]] = [[] for _ in range(clients)]
     statuses: list[Counter] = [Counter() for _ in range(clients)]
@@ -86,6 +114,8 @@ def run_load(url: str | list[str], model_id: str, clients: int, duration: float)
         with httpx.Client(base_url=urls[k % len(urls)], timeout=30) as c:
             i = k
             c.get("/healthz")  # open the connection before the clock starts
+            for w in range(warm):  # and warm up: the timed window measures throughput only
+                c.post(f"/v1/models/{model_id}/plans", json=plan_body(k + w, states))
             barrier.wait()
             while time.perf_counter() < stop_at[0]:
                 obs, joints = states[i % len(states)]
@@ -102,9 +132,10 @@ def run_load(url: str | list[str], model_id: str, clients: int, duration: float)
     threads = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(clients)]
     for t in threads:
         t.start()
+    stop_at[0] = float("inf")
+    barrier.wait(600)
     t0 = time.perf_counter()
     stop_at[0] = t0 + duration
-    barrier.wait()
     for t in threads:
         t.join(duration + 60)
     elapsed = time.perf_counter() - t0
@@ -221,10 +252,74 @@ def scale_out(a: argparse.Namespace) -> dict:
     return out
 
 
+class FloorServer:
+    """``bench/floor_app.py`` in its own process on a free loopback port."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def __enter__(self) -> "FloorServer":
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / "bench" / "floor_app.py"), "--port", str(self.port)],
+                                     env=env, cwd=str(ROOT), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                httpx.get(self.url + "/", timeout=1.0)  # any answer (a 404) means it serves
+                return self
+            except httpx.TransportError:
+                time.sleep(0.1)
+        raise SystemExit("the floor app did not start")
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(20)
+
+
+def timed_load(url: str, pid: int | None, model_id: str, clients: int, duration: float, warm: int) -> dict:
+    """run_load with the server process's CPU time over the window (warm-up included in neither)."""
+    cpu = {}
+
+    def mark(key):
+        cpu[key] = cpu_seconds([pid]) if pid else None
+
+    # the warm-up is inside run_load: CPU is read around the whole call, then the warm-up's share is
+    # removed by measuring it on its own first
+    res = run_load(url, model_id, clients, min(1.0, duration), warm=warm) if warm else None
+    mark("0")
+    out = run_load(url, model_id, clients, duration)
+    mark("1")
+    out["cpu_s"] = round(cpu["1"] - cpu["0"], 2) if pid else None
+    out["cpu_ms_per_request"] = round(1e3 * out["cpu_s"] / out["requests"], 3) if pid and out["requests"] else None
+    out["warm_requests"] = (res or {}).get("requests", 0)
+    return out
+
+
+def against_floor(a: argparse.Namespace, srv: LiveServer, model_id: str) -> list[dict]:
+    """For each client count: the service, then the floor, the same client loop; their ratios."""
+    lines = []
+    with FloorServer() as floor:
+        for n in a.clients:
+            svc = timed_load(srv.url, srv.pid, model_id, n, a.duration, a.warm)
+            flo = timed_load(floor.url, floor.proc.pid if floor.proc else None, model_id, n, a.duration, a.warm)
+            line = {"clients": n, "service": svc, "floor": flo,
+                    "rps_ratio": round(svc["rps"] / flo["rps"], 3) if flo["rps"] else None,
+                    "p50_ratio": round(svc["p50_ms"] / flo["p50_ms"], 3) if flo["p50_ms"] else None,
+                    "p99_ratio": round(svc["p99_ms"] / flo["p99_ms"], 3) if flo["p99_ms"] else None,
+                    "load_average": os.getloadavg()[0], "cpu_count": os.cpu_count()}
+            print(json.dumps(line), flush=True)
+            lines.append(line)
+    return lines
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--clients", type=int, default=4)
-    p.add_argument("--duration", type=float, default=10.0, help="seconds of load (bounded)")
+    p.add_argument("--clients", default="1,8", help="client counts, comma-separated (default 1,8)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of load per run (bounded)")
+    p.add_argument("--warm", type=int, default=10, help="requests per client before the clock starts (default 10)")
     p.add_argument("--data-dir", default=None, help="serve this data directory (default: a temporary one)")
     p.add_argument("--model-id", default=None, help="plan with this ready model instead of learning one")
     p.add_argument("--replicas", type=int, default=None, choices=(1, 2, 3, 4),
@@ -233,22 +328,32 @@ def main() -> None:
     a = p.parse_args()
     if not 0 < a.duration <= 600:
         raise SystemExit("--duration must be in (0, 600] seconds")
+    try:
+        a.clients = [int(c) for c in str(a.clients).split(",") if c]
+    except ValueError:
+        raise SystemExit("--clients must be integers, comma-separated") from None
+    if not a.clients or min(a.clients) < 1:
+        raise SystemExit("--clients must be positive")
     if a.replicas is not None:
+        a.clients = max(a.clients)
         print(json.dumps(scale_out(a)))
         return
     with tempfile.TemporaryDirectory(prefix="planshift-load-") as tmp:
         data = Path(a.data_dir) if a.data_dir else Path(tmp) / "data"
         env = {"PLANSHIFT_LOG_LEVEL": "WARNING"}
+        first: dict = {}
         with LiveServer(data, env=env) as srv:
             learn_s = 0.0
             model_id = a.model_id
             if model_id is None:
                 model_id, learn_s = learn(srv.url, None)  # the default protocol (fitting dominates its time)
-            out = run_load(srv.url, model_id, a.clients, a.duration)
-            out["learn_s"] = round(learn_s, 2)
-            out["model_id"] = model_id
-            out["cpu_count"] = os.cpu_count()
-    print(json.dumps(out))
+                first["first_plan_after_ready_ms"] = first_plan_ms(srv.url, model_id)
+            lines = against_floor(a, srv, model_id)
+        with LiveServer(data, env=env) as srv:  # a restart on the same data: the models are loaded ahead
+            first["first_plan_after_restart_ms"] = first_plan_ms(srv.url, model_id)
+        one = next((ln for ln in lines if ln["clients"] == 1), lines[0])
+        print(json.dumps({**first, "warm_p50_ms": one["service"]["p50_ms"], "learn_s": round(learn_s, 2),
+                          "model_id": model_id, "cpu_count": os.cpu_count()}), flush=True)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from service import db
 from service import store as st
 from service.jobs import JobSpec, LocalProcessRunner, QueueFullError
 from service.lock import DataDirLock, LockedError, PostgresRunnerLock
+from service.preload import Preloading
 from service.problems import ServiceError
 from service.settings import Settings
 
@@ -107,9 +108,12 @@ class FairLock:
 class StoreJobEvents:
     """Events of the in-process runner written to the store (progress throttled: every write is a commit)."""
 
-    def __init__(self, store: st.Store) -> None:
+    def __init__(self, store: st.Store, on_artifact: Any = None) -> None:
         self.store = store
         self._last: dict[str, tuple[float, str, float]] = {}
+        # called with (job_id, artifact) before the job is marked succeeded: the service loads the
+        # model ahead, so that the first plan after "succeeded" does not pay for it
+        self.on_artifact = on_artifact
 
     def on_started(self, job_id: str, pid: int | None) -> None:
         self.store.job_started(job_id, pid)
@@ -132,6 +136,11 @@ class StoreJobEvents:
         from service.queue import STORAGE_FULL_JOB
 
         self._last.pop(job_id, None)
+        if self.on_artifact is not None:
+            try:
+                self.on_artifact(job_id, artifact)
+            except Exception:  # noqa: BLE001 - loading ahead only saves time; the first plan loads it otherwise
+                log.warning("model not loaded ahead", exc_info=True, extra={"job_id": job_id})
         try:
             sha = self.store.job_succeeded(job_id, data=artifact, summary=meta.get("summary") or {})
         except Exception as exc:
@@ -184,7 +193,7 @@ def check_data_dir(settings: Settings) -> None:
         raise StartupError(f"the data directory {d} is not usable: {_os_reason(exc)} (PLANSHIFT_DATA_DIR)") from None
 
 
-class Core:
+class Core(Preloading):
     def __init__(self, settings: Settings, runner: LocalProcessRunner | None = None) -> None:
         self.settings = settings
         self.queue: Any = None
@@ -208,6 +217,13 @@ class Core:
         # replicas (the queue form): every one serves every plan.
         self._library_lock = FairLock()
         self._rollouts = threading.BoundedSemaphore(settings.max_concurrent_rollouts)
+        self._stop = threading.Event()
+        self._poller: threading.Thread | None = None
+        self.preload()
+        if self.queue is not None and settings.preload_poll_s > 0:
+            # queue form: a worker elsewhere stores the model; every replica loads it ahead on its own
+            self._poller = threading.Thread(target=self._poll_ready, name="planshift-preload", daemon=True)
+            self._poller.start()
 
     def _open(self, runner: LocalProcessRunner | None) -> None:
         s = self.settings
@@ -245,10 +261,15 @@ class Core:
         else:
             self.store.recovered = self.store.recover()
             self.runner = runner or LocalProcessRunner(
-                StoreJobEvents(self.store), max_running=s.max_concurrent_jobs, max_queued=s.max_queued_jobs,
-                timeout_s=s.job_timeout_s)
+                StoreJobEvents(self.store, on_artifact=self._preload_artifact), max_running=s.max_concurrent_jobs,
+                max_queued=s.max_queued_jobs, timeout_s=s.job_timeout_s)
 
     def close(self) -> None:
+        stop = getattr(self, "_stop", None)
+        if stop is not None:
+            stop.set()
+            if self._poller is not None:
+                self._poller.join(5)
         if self.runner is not None:
             for job_id in self.runner.shutdown():
                 try:
@@ -406,6 +427,11 @@ class Core:
                     stage, progress = self.queue.progress(job_id)
                     if stage is not None and progress is not None:
                         row = dataclasses.replace(row, stage=stage, progress=max(row.progress, progress))
+                elif row.state == "succeeded":  # the poll that first sees it: the next request plans
+                    try:
+                        self.preload_row(self.store.get_model(row.model_id))
+                    except st.NotFoundError:
+                        pass
             return row
         except st.NotFoundError as exc:
             raise ServiceError(404, str(exc), slug="not-found") from None

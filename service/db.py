@@ -5,8 +5,8 @@ or ``postgresql://...`` (driven by psycopg 3).  The schema is versioned by Alemb
 (``service/migrations``); :func:`migrate` brings any database to the newest revision, under a lock
 so that replicas starting together do not race.
 
-SQLite is opened in WAL mode with ``synchronous=FULL`` and every write transaction starts with
-``BEGIN IMMEDIATE`` (the SQLAlchemy recipe for SQLite's transactions): a transaction that reads and
+SQLite is opened in WAL mode with ``synchronous=FULL`` (``NORMAL`` for the writes a client can
+redo: plan rows) and every write transaction starts with ``BEGIN IMMEDIATE`` (the SQLAlchemy recipe for SQLite's transactions): a transaction that reads and
 then writes cannot be overtaken by another writer.  On PostgreSQL the same read-then-write steps
 take a transaction-level advisory lock (:func:`serialize`).
 """
@@ -119,8 +119,11 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         path = sa.make_url(url).database
         engine = sa.create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", poolclass=sa.pool.NullPool)
     else:
+        # a pool of open connections: opening one (and its PRAGMAs) for every transaction was
+        # ~1.5 ms, three times per plan request.  Only this process uses them (learning workers are
+        # spawned, not forked; the queue form needs PostgreSQL), and close() disposes of them.
         engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
-                                  poolclass=sa.pool.NullPool)
+                                  poolclass=sa.pool.QueuePool, pool_size=4, max_overflow=12)
 
     @event.listens_for(engine, "connect")
     def _connect(dbapi_conn: sqlite3.Connection, _record: Any) -> None:
@@ -135,7 +138,16 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
     @event.listens_for(engine, "begin")
     def _begin(conn: Connection) -> None:
         # reads take no write lock (WAL readers never wait); a write transaction takes it at BEGIN
-        reading = read_only or conn.get_execution_options().get("planshift_read", False)
+        opts = conn.get_execution_options()
+        reading = read_only or opts.get("planshift_read", False)
+        if not reading:
+            # FULL: the commit is on disk when it returns (an fsync of the WAL per commit).  A write
+            # that can be redone (a plan row: the client asks again) may be NORMAL instead: in WAL
+            # mode that is still atomic and survives a crash of the process, and only a power loss
+            # can take back the last such commits — without the fsync that was most of a plan
+            # request's time.  Set per transaction, so every other write stays FULL.
+            conn.exec_driver_sql("PRAGMA synchronous=NORMAL" if opts.get("planshift_redoable") else
+                                 "PRAGMA synchronous=FULL")
         conn.exec_driver_sql("BEGIN" if reading else "BEGIN IMMEDIATE")
 
     return engine

@@ -83,6 +83,8 @@ class Settings(BaseSettings):
     max_concurrent_rollouts: int = Field(2, ge=1, description="Rollouts simulated at once; beyond it 429.")
     model_cache_size: int = Field(4, ge=1, description="Loaded models kept in memory.")
     plan_cache_size: int = Field(256, ge=1, description="Live controllers (plans being stepped) kept in memory.")
+    preload_poll_s: float = Field(0.5, ge=0, le=60, description="Queue form: how often a replica looks for newly"
+                                  " ready models to load ahead of their first plan (0: never).")
 
     # --- metrics -------------------------------------------------------------------
     metrics_port: int | None = Field(

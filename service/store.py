@@ -174,11 +174,22 @@ class Store:
         except BaseException:
             self.close()
             raise
+        if self.sqlite:
+            # One connection held open for the store's life.  Each transaction opens its own (the
+            # pool is NullPool) and closing the *last* connection to a WAL database checkpoints the
+            # WAL into the database and deletes it, with fsyncs — every request paid that (3 closes
+            # per plan, ~5 ms each) and the next write re-created the WAL.  With this one open, the
+            # WAL is checkpointed automatically as it grows, as SQLite intends.
+            self._anchor = self._engine.raw_connection()
         if recover:
             self.recovered = self.recover()
         return self
 
     def close(self) -> None:
+        anchor = getattr(self, "_anchor", None)
+        if anchor is not None:
+            self._anchor = None
+            anchor.close()  # the last connection: the WAL is checkpointed and removed
         if self._engine is not None:
             self._engine.dispose()
             self._engine = None
@@ -190,10 +201,20 @@ class Store:
         return self._engine
 
     @contextmanager
-    def _tx(self) -> Iterator[Connection]:
-        """One write transaction, committed at the end, rolled back on any error."""
-        with self.engine.begin() as conn:
-            yield conn
+    def _tx(self, *, redoable: bool = False) -> Iterator[Connection]:
+        """One write transaction, committed at the end, rolled back on any error.
+
+        ``redoable``: a write the client can redo (SQLite commits it without waiting for the disk,
+        see :func:`service.db.make_engine`; PostgreSQL ignores it).
+        """
+        if not redoable:
+            with self.engine.begin() as conn:
+                yield conn
+            return
+        with self.engine.connect() as raw:
+            conn = raw.execution_options(planshift_redoable=True)
+            with conn.begin():
+                yield conn
 
     @contextmanager
     def _read(self) -> Iterator[Connection]:
@@ -205,6 +226,7 @@ class Store:
         if self._engine is not None:
             self._engine.dispose(close=False)
             self._engine = None
+        self._anchor = None  # the parent's: never closed here
 
     def ping(self) -> None:
         """Raise if the database cannot be read."""
@@ -385,7 +407,7 @@ class Store:
     # ------------------------------------------------------------------ plans
     def create_plan(self, *, model_id: str, request: dict[str, Any], plan: dict[str, Any]) -> PlanRow:
         plan_id = new_id("pln")
-        with self._tx() as c:
+        with self._tx(redoable=True) as c:
             if c.execute(sa.select(M.c.id).where(M.c.id == model_id, M.c.state == "ready")).first() is None:
                 raise ConflictError(f"model {model_id} is no longer ready")
             c.execute(P.insert().values(id=plan_id, model_id=model_id, request=dumps(request),
