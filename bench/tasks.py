@@ -19,9 +19,11 @@ Task kinds (targets by index into y of the ``paper`` scene):
 Columns: ``median_final_error`` and ``median_steps`` over the executed runs (not refused);
 ``path_ratio`` = executed hand path length / :func:`planshift.world.oracle.oracle_path_length` (the
 shortest hand path an agent knowing the true geometry takes), median over the successful runs;
-``plan_ms_p50``/``p95`` = in-process :func:`planshift.planning.planner.plan` latency at the start state, over
-``--plan-repeats`` repeated calls per run after one warm-up call (``plan_ms_cold_p50``: the first
-call on a model, which builds the CasADi solvers).
+``plan_cpu_ms_p50``/``p95`` = CPU time (the thread's) of in-process :func:`planshift.planning.planner.plan`
+at the start state, over ``--plan-repeats`` repeated calls per run after the first call
+(``plan_cpu_ms_cold_p50``: that first call, on a freshly loaded model; ``cold_to_warm_cpu`` their
+ratio), with ``plan_ms_*``, the wall time, beside it.  ``--budget-scale K`` learns with every
+phase's budget times K (its own cache entries), for plan time against the amount of data.
 
 One model per seed, learned with the default budget and cached in a temp directory keyed by the
 seed and a hash of the library's source, so re-running after a code change relearns but re-running
@@ -82,8 +84,8 @@ def cache_dir() -> Path:
     return d
 
 
-def cache_path(seed: int, src: str | None = None, noise: float | None = None) -> Path:
-    tag = "" if noise is None else f"-noise{noise:g}"
+def cache_path(seed: int, src: str | None = None, noise: float | None = None, budget_scale: int = 1) -> Path:
+    tag = ("" if noise is None else f"-noise{noise:g}") + ("" if budget_scale == 1 else f"-budget{budget_scale}x")
     # PLANSHIFT_BENCH_SRC pins the models to one code version's, so a planning change is timed on
     # the very models its predecessor planned on (a before/after on the same data).
     return cache_dir() / f"paper{tag}-seed{seed}-{src or os.environ.get('PLANSHIFT_BENCH_SRC') or source_hash()}.npz"
@@ -96,14 +98,23 @@ def paper_scene(noise: float | None = None):
     return scene if noise is None else scene.with_overrides(noise=noise)
 
 
-def get_model(seed: int, *, fresh: bool = False, noise: float | None = None):
+def scaled_budget(k: int) -> dict | None:
+    """Every phase of the default budget times ``k`` (None for k = 1: the default itself)."""
+    from dataclasses import asdict
+
+    from planshift.learning.protocol import Budget
+
+    return None if k == 1 else {f: k * v for f, v in asdict(Budget()).items()}
+
+
+def get_model(seed: int, *, fresh: bool = False, noise: float | None = None, budget_scale: int = 1):
     """The default-budget model of ``seed`` (on the paper scene, at observation noise ``noise``
-    if given): from the cache, or learned (and cached)."""
+    if given; every phase's budget times ``budget_scale``): from the cache, or learned (and cached)."""
     from planshift.errors import ModelFormatError
     from planshift.learning.protocol import learn
     from planshift.learning.model import Model
 
-    path = cache_path(seed, noise=noise)
+    path = cache_path(seed, noise=noise, budget_scale=budget_scale)
     if path.exists() and not fresh:
         try:
             return Model.load(path), 0.0, True
@@ -111,7 +122,7 @@ def get_model(seed: int, *, fresh: bool = False, noise: float | None = None):
             pass  # a stale or broken cache entry: learn again
     t0 = time.perf_counter()
     with stdout_to_stderr():  # stdout is for the JSON lines only
-        model = learn(paper_scene(noise), seed=seed)
+        model = learn(paper_scene(noise), seed=seed, budget=scaled_budget(budget_scale))
     model.save(path)
     return model, time.perf_counter() - t0, False
 
@@ -173,11 +184,12 @@ def targets_for(kind: str, seed: int, n_random: int, scene) -> list[tuple[dict[i
 
 
 # -- one run --------------------------------------------------------------------------------------------
-def plan_latency(model, obs, target, repeats: int) -> tuple[float, list[float], bool, str | None]:
-    """(first call ms, warm call ms list, refused, error) for plan() at the observation."""
-    times, refused, error = [], False, None
+def plan_latency(model, obs, target, repeats: int) -> tuple[list[float], list[float], bool, str | None]:
+    """(wall ms list, CPU ms list, refused, error) for plan() at the observation: the first call, then
+    ``repeats`` warm ones.  CPU time (this thread's) is what other load on the machine disturbs least."""
+    times, cpu, refused, error = [], [], False, None
     for _ in range(repeats + 1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             plan(model, observation=obs.y, joints=obs.theta, target=target)
         except UnreachableTargetError:
@@ -185,7 +197,8 @@ def plan_latency(model, obs, target, repeats: int) -> tuple[float, list[float], 
         except PlanshiftError as exc:  # the planner failing otherwise is a failure of the run, not of the bench
             error = f"plan() raised {type(exc).__name__}: {exc}"
         times.append(1e3 * (time.perf_counter() - t0))
-    return times[0], times[1:], refused, error
+        cpu.append(1e3 * (time.thread_time() - c0))
+    return times, cpu, refused, error
 
 
 def hand_path_length(scene, traj) -> float:
@@ -197,9 +210,10 @@ def hand_path_length(scene, traj) -> float:
 def run_one(model, kind: str, target: dict[int, float], episode: int, repeats: int) -> dict:
     scene = model.scene
     obs = World(scene).reset(seed=episode)
-    cold, warm, refused, error = plan_latency(model, obs, target, repeats)
+    wall, cpu, refused, error = plan_latency(model, obs, target, repeats)
     rec = {"kind": kind, "target": {str(k): v for k, v in target.items()}, "episode": episode,
-           "plan_ms_first": cold, "plan_ms": warm, "refused": refused}
+           "plan_ms_first": wall[0], "plan_ms": wall[1:], "plan_cpu_ms_first": cpu[0], "plan_cpu_ms": cpu[1:],
+           "refused": refused}
     if error is not None:
         rec.update(success=False, error=error)
         return rec
@@ -240,6 +254,7 @@ def aggregate(kind: str, recs: list[dict], seeds: list[int]) -> dict:
     ex = [r for r in recs if "steps" in r]
     ok = [r for r in ex if r["success"]]
     warm = [t for r in recs for t in r["plan_ms"]]
+    cpu = [t for r in recs for t in r["plan_cpu_ms"]]
     ratios = [r["hand_path"] / r["oracle_path"] for r in ok if r["oracle_path"] > 0.01]
     return {
         "task": kind, "runs": len(recs), "successes": sum(bool(r["success"]) for r in recs),
@@ -248,6 +263,10 @@ def aggregate(kind: str, recs: list[dict], seeds: list[int]) -> dict:
         "median_final_error": _median([r["final_error"] for r in ex]),
         "median_steps": _median([r["steps"] for r in ex]),
         "path_ratio": _median(ratios),
+        "plan_cpu_ms_p50": _pct(cpu, 50), "plan_cpu_ms_p95": _pct(cpu, 95),
+        "plan_cpu_ms_cold_p50": _pct([r["plan_cpu_ms_first"] for r in recs], 50),
+        "cold_to_warm_cpu": round(_pct([r["plan_cpu_ms_first"] for r in recs], 50) / _pct(cpu, 50), 3)
+        if cpu and _pct(cpu, 50) else None,
         "plan_ms_p50": _pct(warm, 50), "plan_ms_p95": _pct(warm, 95),
         "plan_ms_cold_p50": _pct([r["plan_ms_first"] for r in recs], 50),
         "seeds": seeds,
@@ -277,6 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fresh", action="store_true", help="relearn even if a cached model exists")
     ap.add_argument("--noise", type=float, default=None,
                     help="observation noise σ of the paper scene (default: the preset's)")
+    ap.add_argument("--budget-scale", type=int, default=1,
+                    help="learn with every phase's budget times K (plan time against the data's size; own cache)")
     ap.add_argument("--details", default=None, help="also write every run as JSON lines to this file")
     ap.add_argument("--quiet", action="store_true", help="no progress bar or per-run lines on stderr")
     args = ap.parse_args(argv)
@@ -286,8 +307,7 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unknown kind(s): {', '.join(sorted(bad))}")
     recs: dict[str, list[dict]] = {k: [] for k in kinds}
-    # Every model stays referenced until the end: the planner caches CasADi solvers by id() of a
-    # boundary, and a freed model's id can be reused by the next one's boundary.
+    # every model stays referenced until the end (what the planner caches on a model lives as long)
     models = []
     t_all = time.perf_counter()
     per_seed = {"random-hand": args.random, "random-box": args.random, "random-disc": args.random,
@@ -296,7 +316,7 @@ def main(argv=None) -> int:
     say = (lambda text: None) if args.quiet else (lambda text: bar.write(text.rstrip("\n"), file=sys.stderr))
     for seed in seeds:
         bar.set_description(f"seed {seed}: learning")
-        model, learn_s, cached = get_model(seed, fresh=args.fresh, noise=args.noise)
+        model, learn_s, cached = get_model(seed, fresh=args.fresh, noise=args.noise, budget_scale=args.budget_scale)
         models.append(model)
         bar.set_description(f"seed {seed}")
         say(f"seed {seed}: model {'from cache' if cached else f'learned in {learn_s:.1f} s'}; groups {model.groups}")
@@ -314,7 +334,7 @@ def main(argv=None) -> int:
                 bar.update(1)
     bar.close()
     for kind in kinds:
-        print(json.dumps(aggregate(kind, recs[kind], seeds)), flush=True)
+        print(json.dumps({**aggregate(kind, recs[kind], seeds), "budget_scale": args.budget_scale}), flush=True)
     if args.details:
         with open(args.details, "w") as f:
             for kind in kinds:

@@ -89,7 +89,7 @@ class HandReach:
 
     def _gauss_newton(self, P, th, iterations):
         """Projected damped Gauss–Newton, each point on its own: a point stops once it is on
-        the map (residual < 1e-7), its step is below 1e-9 rad or its residual stops falling
+        the map (residual < 1e-7), its step is below 1e-9 rad or its residual stops changing
         (a bound or the edge of the reach holds it), so one far point does not keep the
         others iterating.  The map and its Jacobian come from one evaluation of the basis
         per iteration.  Returns (θ, residual, still improving after ``iterations``)."""
@@ -109,8 +109,8 @@ class HandReach:
             moved = np.max(np.abs(new - th[active]), axis=1) > 1e-9
             th[active] = new
             f_new, J[active] = self._eval(new)
-            # a point whose residual no longer falls (by 1e-7) has converged off the map
-            gained = np.linalg.norm(e, axis=1) - np.linalg.norm(P[active] - f_new, axis=1) > 1e-7
+            # a point whose residual no longer changes (by 1e-9) has converged off the map
+            gained = np.abs(np.linalg.norm(e, axis=1) - np.linalg.norm(P[active] - f_new, axis=1)) > 1e-9
             f[active] = f_new
             active = active[moved & gained]
         still = np.zeros(len(P), bool)

@@ -1,0 +1,113 @@
+"""What the plan path's speed-ups (issue 13) must keep: the same answers, computed more cheaply.
+
+* the via-point projection (min t² s.t. F(p0 + t·n) = 0) is the root of F along the normal nearest
+  p0, found by bracketing: it lands on F = 0 and picks the nearer of two roots;
+* the hand's reach (Gauss–Newton per point, stopping early, restarting only where a bound held a
+  point) gives the residuals of the plain iteration on every point, in reach and out of it;
+* a loaded model carries the planner's per-model caches (so its first plan builds nothing), and a
+  push map read back from a file is the map that was written (its kernel width is not chosen again).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planshift.boundary.learned import Boundary
+from planshift.boundary.svm.estimator import BoundarySVM
+from planshift.errors import ModelFormatError, SolverError
+from planshift.learning.reach_chain import HAND_TOL, HandReach
+from planshift.mapping.adapters import GroupMap
+from planshift.mapping.kinematic import KinematicMap
+from planshift.planning.planner import _project
+from planshift.world.oracle import forward
+from planshift.world.scene import load_scene
+
+
+@pytest.fixture(scope="module")
+def slab():
+    """A boundary with two roots along x: mode j (d = −1) for −0.04 < x < 0.06, mode i outside."""
+    rng = np.random.default_rng(0)
+    X = np.column_stack([rng.uniform(-0.3, 0.3, 1500), rng.uniform(-0.1, 0.1, 1500), rng.uniform(0.4, 0.6, 1500)])
+    d = np.where((X[:, 0] > -0.04) & (X[:, 0] < 0.06), -1, 1)
+    svm = BoundarySVM(sigma=0.5, nu=100.0).fit(X, d)
+    b = Boundary(lower=0, upper=1, pusher=0, pushed=1, pusher_cols=[0, 1], pushed_cols=[2], svm=svm,
+                 f_range=float(np.ptp(svm.decision_function(X))), bin_width=0.1)
+    return b
+
+
+def test_the_via_point_is_the_root_of_f_nearest_the_contact(slab):
+    n = np.array([1.0, 0.0])
+    for p0, near in (([0.0, 0.0], -0.04), ([0.03, 0.02], 0.06)):
+        p = _project(None, slab, np.array(p0), np.array([0.5]), n)
+        assert abs(p[1] - p0[1]) < 1e-12  # moved along the normal only
+        assert abs(slab.F(np.r_[p, 0.5])) < 1e-6 * slab.f_range  # on F = 0
+        assert abs(p[0] - near) < 0.015  # the nearer root (the SVM's, a little off the data's)
+
+
+def test_a_via_point_with_no_root_within_reach_is_a_solver_error(slab):
+    with pytest.raises(SolverError) as exc:
+        _project(None, slab, np.array([0.25, 0.0]), np.array([0.5]), np.array([1.0, 0.0]))
+    assert exc.value.status == "no_root"
+
+
+def _plain_solve(hr, P, iterations=10):
+    """The reference: projected damped Gauss–Newton on every point for every iteration, from each
+    of the 4 nearest samples of the joint range, keeping the best (what HandReach did before)."""
+    _, idx = hr.tree.query(P, k=4)
+    best_r = np.full(len(P), np.inf)
+    for k in range(idx.shape[1]):
+        th = hr.theta[idx[:, k]].copy()
+        for _ in range(iterations):
+            e = P - hr.kin.predict(th)
+            J = hr.kin.jacobian(th)
+            A = J @ np.transpose(J, (0, 2, 1)) + 1e-6 * np.eye(2)
+            th = np.clip(th + np.einsum("kdn,kd->kn", J, np.linalg.solve(A, e[..., None])[..., 0]), hr.lo, hr.hi)
+        best_r = np.minimum(best_r, np.linalg.norm(P - hr.kin.predict(th), axis=1))
+    return best_r
+
+
+def test_hand_reach_stopping_early_changes_no_residual():
+    """Points in reach, and out of it (where the iteration stalls and only the stopping rules end it)."""
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(0).uniform(lo, hi, (600, 2))
+    hr = HandReach(KinematicMap().fit(th, forward(scene, th)))
+    base = np.array(scene.arm.base)
+    far = base + np.array([[r * np.cos(a), r * np.sin(a)] for r in (1.5, 1.7) for a in np.linspace(-0.6, 2.0, 7)])
+    near = forward(scene, np.random.default_rng(1).uniform(lo + 0.1, hi - 0.1, (20, 2)))
+    P = np.vstack([far, near, [[-0.6, 0.5]]])  # the last: behind the base, the shoulder's limit holds it
+    _, r = hr.solve_many(P)
+    ref = _plain_solve(hr, P)
+    assert np.all(r[len(far):len(far) + 20] < HAND_TOL)
+    assert np.all(ref[: len(far)] > 0.05)  # out of reach
+    # the early stops may end a stalled point slightly sooner or later: far below HAND_TOL
+    assert np.all(np.abs(r - ref) < 1e-4), np.c_[r, ref]
+
+
+def test_a_loaded_model_carries_the_planners_caches(paper_model):
+    from planshift.learning.model import Model
+
+    m = Model.from_bytes(paper_model.to_bytes())
+    assert getattr(m, "_hand_reach", None) is not None and m._hand_reach.kin is m.kin
+    for h in m.pushed_by(0):
+        b = m.boundary_between(0, h)
+        cached = getattr(b, "_free_hand", None)
+        assert cached is not None and cached[0] is m.map_between(0, h)
+
+
+def test_a_push_map_read_back_is_the_map_written():
+    rng = np.random.default_rng(3)
+    x = np.column_stack([rng.uniform(0.5, 1.5, 300), rng.uniform(-0.2, 0.2, 300), rng.uniform(0.3, 1.2, 300)])
+    du = rng.normal(0, 0.01, (300, 2))
+    dv = du[:, :1] * (1 + 0.5 * (x[:, 1:2] > 0))  # the push relation differs across the face: a local fit
+    gm = GroupMap().fit(x, du, dv)
+    back = GroupMap.from_arrays(gm.to_arrays())
+    assert back.bandwidth_ == gm.bandwidth_
+    q = x[:20]
+    assert np.array_equal(back.jacobian(q), gm.jacobian(q))
+    bad = gm.to_arrays()
+    bad["params"] = bad["params"].copy()
+    bad["params"][2] = np.nan
+    with pytest.raises(ModelFormatError):
+        GroupMap.from_arrays(bad)
