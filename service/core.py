@@ -427,11 +427,13 @@ class Core(Preloading):
                     stage, progress = self.queue.progress(job_id)
                     if stage is not None and progress is not None:
                         row = dataclasses.replace(row, stage=stage, progress=max(row.progress, progress))
-                elif row.state == "succeeded":  # the poll that first sees it: the next request plans
-                    try:
-                        self.preload_row(self.store.get_model(row.model_id))
-                    except st.NotFoundError:
-                        pass
+            if row.state == "succeeded" and self.queue is not None:
+                # queue form: a worker stored the model; the poll that sees the job done loads it, so
+                # that the plan its client sends next does not (a no-op once it is cached)
+                try:
+                    self.preload_row(self.store.get_model(row.model_id))
+                except st.NotFoundError:
+                    pass
             return row
         except st.NotFoundError as exc:
             raise ServiceError(404, str(exc), slug="not-found") from None

@@ -119,9 +119,12 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         path = sa.make_url(url).database
         engine = sa.create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", poolclass=sa.pool.NullPool)
     else:
-        # a pool of open connections: opening one (and its PRAGMAs) for every transaction was
-        # ~1.5 ms, three times per plan request.  Only this process uses them (learning workers are
-        # spawned, not forked; the queue form needs PostgreSQL), and close() disposes of them.
+        # A pool of open connections.  With a new connection per transaction (NullPool), every
+        # request paid its opening and PRAGMAs (~1.5 ms, three times per plan) and, worse, closing
+        # the *last* connection to a WAL database checkpoints the WAL into the database and deletes
+        # it, with fsyncs (~5 ms per close), and the next write re-creates it.  Kept open, the WAL
+        # is checkpointed as it grows, as SQLite intends.  Only this process uses them (learning
+        # workers are spawned, not forked; the queue form needs PostgreSQL); Store.close disposes.
         engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
                                   poolclass=sa.pool.QueuePool, pool_size=4, max_overflow=12)
 

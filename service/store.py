@@ -174,22 +174,11 @@ class Store:
         except BaseException:
             self.close()
             raise
-        if self.sqlite:
-            # One connection held open for the store's life.  Each transaction opens its own (the
-            # pool is NullPool) and closing the *last* connection to a WAL database checkpoints the
-            # WAL into the database and deletes it, with fsyncs — every request paid that (3 closes
-            # per plan, ~5 ms each) and the next write re-created the WAL.  With this one open, the
-            # WAL is checkpointed automatically as it grows, as SQLite intends.
-            self._anchor = self._engine.raw_connection()
         if recover:
             self.recovered = self.recover()
         return self
 
     def close(self) -> None:
-        anchor = getattr(self, "_anchor", None)
-        if anchor is not None:
-            self._anchor = None
-            anchor.close()  # the last connection: the WAL is checkpointed and removed
         if self._engine is not None:
             self._engine.dispose()
             self._engine = None
@@ -226,7 +215,6 @@ class Store:
         if self._engine is not None:
             self._engine.dispose(close=False)
             self._engine = None
-        self._anchor = None  # the parent's: never closed here
 
     def ping(self) -> None:
         """Raise if the database cannot be read."""
