@@ -398,15 +398,19 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
             shift = gmap.dfollow(pushed_total)
             ends = hr.solve_many(np.array([q + shift for q in qs]))[1]  # the path's end first: cheap
             best = (qs[int(np.argmin(ends))], float(np.min(ends)))
-            for q, end in zip(qs, ends):
-                if end > HAND_TOL:
-                    continue
-                miss = float(np.max(hr.solve_many(hr.path_points(q, q + shift, spacing=0.05))[1]))
+            # the whole paths of the candidates whose end is reachable, in one batch (each point is
+            # solved on its own, so batching changes no residual), then taken in the same order
+            ok = [k for k in range(len(qs)) if ends[k] <= HAND_TOL]
+            paths = [hr.path_points(qs[k], qs[k] + shift, spacing=0.05) for k in ok]
+            res = hr.solve_many(np.vstack(paths))[1] if paths else np.empty(0)
+            cuts = np.cumsum([0] + [len(pp) for pp in paths])
+            for j, k in enumerate(ok):
+                miss = float(np.max(res[cuts[j]:cuts[j + 1]]))
                 if miss <= HAND_TOL:
-                    best = (q, miss)
+                    best = (qs[k], miss)
                     break
                 if best[1] > HAND_TOL and miss < best[1]:
-                    best = (q, miss)
+                    best = (qs[k], miss)
         p0, info_reach = best
     else:
         p0 = np.median(cand, axis=0)
