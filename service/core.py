@@ -210,9 +210,11 @@ class Core(Preloading):
         self._controllers = _LRU(settings.plan_cache_size)
         self._figures = _LRU(8)
         self.last_disk_full = 0.0  # monotonic time of the last write refused for want of space
-        # One library call at a time.  The planner keeps CasADi/IPOPT solver objects in a process-wide
-        # cache, and two threads inside one of them crash the whole process (a segfault, reproduced with
-        # four threads planning at once); matplotlib's pyplot is not thread-safe either.  The GIL already
+        # One library call at a time.  The planner used to keep CasADi/IPOPT solver objects in a
+        # process-wide cache, and two threads inside one crashed the process (a segfault with four
+        # threads planning at once); it no longer builds any (issue 13), but a rollout drives one DART
+        # world, a model fills its caches on first use, and matplotlib's pyplot is not thread-safe
+        # either, so the lock stays (loading a model ahead takes none: service/preload.py).  The GIL already
         # holds this process to about one core, so the lock costs little throughput; for more, run more
         # replicas (the queue form): every one serves every plan.
         self._library_lock = FairLock()
