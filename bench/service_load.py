@@ -21,7 +21,8 @@ over the window) beside ``duration_s``, and the ratios ``rps_ratio`` (service / 
 ``p99_ratio``.  Then one line with the **first-request latencies** on their own:
 ``first_plan_after_ready_ms`` (the first plan the moment the learn job reports success) and
 ``first_plan_after_restart_ms`` (the first plan after the service is stopped and started again on
-the same data), beside the warm p50 of one client.
+the same data), each with the server's CPU time for it (``*_cpu_ms``), beside the warm p50 and CPU
+per request of one client.
 
 ``--replicas N`` starts a real PostgreSQL and redis-server (the Debian packages' binaries, as the
 tests do) and measures the queue form: learn-job throughput with 1 worker, then with N workers
@@ -88,17 +89,20 @@ def plan_body(i: int, states) -> dict:
     return {"observation": obs, "joints": joints, "target": TARGETS[i % len(TARGETS)]}
 
 
-def first_plan_ms(url: str, model_id: str) -> float:
-    """Latency of one plan request on a fresh connection (the first after a restart or a model's readiness)."""
+def first_plan_ms(url: str, model_id: str, pid: int | None = None) -> tuple[float, float | None]:
+    """(wall ms, server CPU ms) of one plan request on a fresh connection (the first after a restart or
+    a model's readiness).  The CPU time is the server process's over the request, in clock ticks (10 ms)."""
     body = plan_body(0, start_states(1))
     with httpx.Client(base_url=url, timeout=120) as c:
         c.get("/healthz")
+        cpu0 = cpu_seconds([pid]) if pid else None
         t = time.perf_counter()
         r = c.post(f"/v1/models/{model_id}/plans", json=body)
         ms = 1e3 * (time.perf_counter() - t)
+        cpu = round(1e3 * (cpu_seconds([pid]) - cpu0), 1) if pid else None
     if r.status_code != 201:
         raise SystemExit(f"the first plan answered {r.status_code}: {r.text[:200]}")
-    return round(ms, 2)
+    return round(ms, 2), cpu
 
 
 def run_load(url: str | list[str], model_id: str, clients: int, duration: float, warm: int = 0) -> dict:
@@ -224,7 +228,11 @@ def scale_out(a: argparse.Namespace) -> dict:
                 res = learn_throughput(urls, a.jobs, [w.pid for w in workers if w.pid])
                 out[f"learn_{n}_workers"] = res
                 out.setdefault("model_id", res["model_id"])
-            warm_up(urls, out["model_id"])  # every replica loads the model and builds its solvers first
+            # the first plan on each replica after the model became ready (it was loaded ahead: by the
+            # replica that saw its job succeed, and by every replica's poller)
+            out["first_plan_after_ready_ms"] = [first_plan_ms(u, out["model_id"], s.pid)[0]
+                                                for u, s in zip(urls, servers)]
+            warm_up(urls, out["model_id"])  # then a few plans on every replica before the clock
             for n in sorted({1, a.replicas}):
                 pids = [s.pid for s in servers[:n] if s.pid]
                 cpu0 = cpu_seconds(pids)
@@ -347,12 +355,15 @@ def main() -> None:
             model_id = a.model_id
             if model_id is None:
                 model_id, learn_s = learn(srv.url, None)  # the default protocol (fitting dominates its time)
-                first["first_plan_after_ready_ms"] = first_plan_ms(srv.url, model_id)
+                first["first_plan_after_ready_ms"], first["first_plan_after_ready_cpu_ms"] = \
+                    first_plan_ms(srv.url, model_id, srv.pid)
             lines = against_floor(a, srv, model_id)
         with LiveServer(data, env=env) as srv:  # a restart on the same data: the models are loaded ahead
-            first["first_plan_after_restart_ms"] = first_plan_ms(srv.url, model_id)
+            first["first_plan_after_restart_ms"], first["first_plan_after_restart_cpu_ms"] = \
+                first_plan_ms(srv.url, model_id, srv.pid)
         one = next((ln for ln in lines if ln["clients"] == 1), lines[0])
-        print(json.dumps({**first, "warm_p50_ms": one["service"]["p50_ms"], "learn_s": round(learn_s, 2),
+        print(json.dumps({**first, "warm_p50_ms": one["service"]["p50_ms"],
+                          "warm_cpu_ms_per_request": one["service"]["cpu_ms_per_request"], "learn_s": round(learn_s, 2),
                           "model_id": model_id, "cpu_count": os.cpu_count()}), flush=True)
 
 
