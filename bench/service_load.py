@@ -359,6 +359,10 @@ def main() -> None:
                     first_plan_ms(srv.url, model_id, srv.pid)
             lines = against_floor(a, srv, model_id)
         with LiveServer(data, env=env) as srv:  # a restart on the same data: the models are loaded ahead
+            t = time.perf_counter()
+            while httpx.get(srv.url + "/readyz", timeout=30).json().get("preloading") and time.perf_counter() - t < 300:
+                time.sleep(0.2)
+            first["preload_s"] = round(time.perf_counter() - t, 2)
             first["first_plan_after_restart_ms"], first["first_plan_after_restart_cpu_ms"] = \
                 first_plan_ms(srv.url, model_id, srv.pid)
         one = next((ln for ln in lines if ln["clients"] == 1), lines[0])

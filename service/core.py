@@ -221,7 +221,7 @@ class Core(Preloading):
         self._rollouts = threading.BoundedSemaphore(settings.max_concurrent_rollouts)
         self._stop = threading.Event()
         self._poller: threading.Thread | None = None
-        self.preload()
+        self.start_preloading()
         if self.queue is not None and settings.preload_poll_s > 0:
             # queue form: a worker elsewhere stores the model; every replica loads it ahead on its own
             self._poller = threading.Thread(target=self._poll_ready, name="planshift-preload", daemon=True)
@@ -272,6 +272,7 @@ class Core(Preloading):
             stop.set()
             if self._poller is not None:
                 self._poller.join(5)
+            self.preloaded.wait(60)  # the start-up loads read the store: let them finish first
         if self.runner is not None:
             for job_id in self.runner.shutdown():
                 try:
@@ -335,7 +336,8 @@ class Core(Preloading):
                 log.warning("readiness: queue check failed", exc_info=True)
                 raise not_ready("the job queue is not reachable") from None
         return {"models": sum(models.values()), "models_corrupt": models.get("corrupt", 0),
-                "jobs_running": jobs["running"], "jobs_queued": jobs["queued"]}
+                "jobs_running": jobs["running"], "jobs_queued": jobs["queued"],
+                "preloading": not self.preloaded.is_set()}
 
     def check_free_space(self) -> None:
         """Embedded form: refuse work whose result could not be stored (507) when the data directory's
@@ -518,6 +520,9 @@ class Core(Preloading):
         ``corrupt`` (for every replica) and is refused with 409.
         """
         cached = self._models.get(row.id)
+        if cached is None:
+            self.wait_loading(row.id)  # being loaded ahead: that load, not a second one
+            cached = self._models.get(row.id)
         if cached is not None and cached[0] == row.sha256:
             return cached[1]
         from planshift import Model, ModelFormatError

@@ -3,7 +3,10 @@
 A model's first load (~0.2-0.4 s: parsing its arrays, rebuilding its mappings, the planner's
 per-model caches, :meth:`planshift.Model.prepare`) is paid before its first plan, not by it:
 
-* at start-up, for the most recent ready models (up to ``PLANSHIFT_MODEL_CACHE_SIZE``);
+* at start-up, for the most recent ready models (up to ``PLANSHIFT_MODEL_CACHE_SIZE``), in a thread:
+  the server answers at once (importing the library and loading take seconds of CPU), ``/readyz``
+  says ``preloading`` until it is done, and a plan for a model being loaded waits for that load
+  instead of doing its own;
 * embedded form: when a learn job's artifact arrives, from the bytes in hand, before the job is
   marked succeeded;
 * queue form (a worker elsewhere stores the model): when a job poll on a replica first sees the job
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import threading
 from typing import Any
 
 from service import store as st
@@ -32,6 +36,27 @@ class Preloading:
     settings: Any
     _models: Any
     _stop: Any
+
+    def start_preloading(self) -> None:
+        """Load the most recent ready models in a thread (:meth:`preload`); ``preloaded`` is set when done."""
+        self._loading: dict[str, threading.Event] = {}
+        self._loading_lock = threading.Lock()
+        self.preloaded = threading.Event()
+
+        def run() -> None:
+            try:
+                self.preload()
+            finally:
+                self.preloaded.set()
+
+        threading.Thread(target=run, name="planshift-preload-start", daemon=True).start()
+
+    def wait_loading(self, model_id: str, timeout: float = 120.0) -> None:
+        """If ``model_id`` is being loaded ahead right now, wait for that load (then it is cached)."""
+        with self._loading_lock:
+            ev = self._loading.get(model_id)
+        if ev is not None:
+            ev.wait(timeout)
 
     def preload(self) -> int:
         """Load the most recent ready models (up to PLANSHIFT_MODEL_CACHE_SIZE) into the cache; how many."""
@@ -50,14 +75,23 @@ class Preloading:
         failed = self.__dict__.setdefault("_preload_failed", set())
         if (row.id, row.sha256) in failed:
             return False
-        from planshift import Model, ModelFormatError
-
+        with self._loading_lock:
+            if row.id in self._loading:
+                return False  # another thread is loading it
+            ev = self._loading[row.id] = threading.Event()
         try:
-            model = Model.from_bytes(self.store.read_artifact(row.sha256))
-        except (st.ArtifactCorruptError, ModelFormatError):
-            failed.add((row.id, row.sha256))  # not again (the poller): its first request marks it corrupt
-            return False
-        self._models.put(row.id, (row.sha256, model))
+            from planshift import Model, ModelFormatError
+
+            try:
+                model = Model.from_bytes(self.store.read_artifact(row.sha256))
+            except (st.ArtifactCorruptError, ModelFormatError):
+                failed.add((row.id, row.sha256))  # not again (the poller): its first request marks it corrupt
+                return False
+            self._models.put(row.id, (row.sha256, model))
+        finally:
+            with self._loading_lock:
+                self._loading.pop(row.id, None)
+            ev.set()
         log.info("model loaded ahead", extra={"model_id": row.id})
         return True
 

@@ -227,3 +227,5 @@ class Ready(Health):
     models_corrupt: int = Field(description="Models whose stored artifact failed its checksum (state 'corrupt').")
     jobs_running: int
     jobs_queued: int
+    preloading: bool = Field(False, description="The most recent ready models are still being loaded ahead"
+                             " of their first plan (after a start).")

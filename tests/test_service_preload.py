@@ -51,7 +51,9 @@ def test_a_restarted_service_has_its_ready_models_loaded(tmp_path, artifact):
     s.close()
     core = Core(Settings(data_dir=tmp_path / "d"))
     try:
+        assert core.preloaded.wait(120)  # in a thread: the server answers meanwhile
         assert _cached(core, row.id)
+        assert core.readiness()["preloading"] is False
     finally:
         core.close()
 
