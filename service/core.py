@@ -28,6 +28,7 @@ from service import db
 from service import store as st
 from service.jobs import JobSpec, LocalProcessRunner, QueueFullError
 from service.lock import DataDirLock, LockedError, PostgresRunnerLock
+from service.preload import Preloading
 from service.problems import ServiceError
 from service.settings import Settings
 
@@ -107,9 +108,12 @@ class FairLock:
 class StoreJobEvents:
     """Events of the in-process runner written to the store (progress throttled: every write is a commit)."""
 
-    def __init__(self, store: st.Store) -> None:
+    def __init__(self, store: st.Store, on_artifact: Any = None) -> None:
         self.store = store
         self._last: dict[str, tuple[float, str, float]] = {}
+        # called with (job_id, artifact) before the job is marked succeeded: the service loads the
+        # model ahead, so that the first plan after "succeeded" does not pay for it
+        self.on_artifact = on_artifact
 
     def on_started(self, job_id: str, pid: int | None) -> None:
         self.store.job_started(job_id, pid)
@@ -132,6 +136,11 @@ class StoreJobEvents:
         from service.queue import STORAGE_FULL_JOB
 
         self._last.pop(job_id, None)
+        if self.on_artifact is not None:
+            try:
+                self.on_artifact(job_id, artifact)
+            except Exception:  # noqa: BLE001 - loading ahead only saves time; the first plan loads it otherwise
+                log.warning("model not loaded ahead", exc_info=True, extra={"job_id": job_id})
         try:
             sha = self.store.job_succeeded(job_id, data=artifact, summary=meta.get("summary") or {})
         except Exception as exc:
@@ -184,7 +193,7 @@ def check_data_dir(settings: Settings) -> None:
         raise StartupError(f"the data directory {d} is not usable: {_os_reason(exc)} (PLANSHIFT_DATA_DIR)") from None
 
 
-class Core:
+class Core(Preloading):
     def __init__(self, settings: Settings, runner: LocalProcessRunner | None = None) -> None:
         self.settings = settings
         self.queue: Any = None
@@ -201,13 +210,22 @@ class Core:
         self._controllers = _LRU(settings.plan_cache_size)
         self._figures = _LRU(8)
         self.last_disk_full = 0.0  # monotonic time of the last write refused for want of space
-        # One library call at a time.  The planner keeps CasADi/IPOPT solver objects in a process-wide
-        # cache, and two threads inside one of them crash the whole process (a segfault, reproduced with
-        # four threads planning at once); matplotlib's pyplot is not thread-safe either.  The GIL already
+        # One library call at a time.  The planner used to keep CasADi/IPOPT solver objects in a
+        # process-wide cache, and two threads inside one crashed the process (a segfault with four
+        # threads planning at once); it no longer builds any (issue 13), but a rollout drives one DART
+        # world, a model fills its caches on first use, and matplotlib's pyplot is not thread-safe
+        # either, so the lock stays (loading a model ahead takes none: service/preload.py).  The GIL already
         # holds this process to about one core, so the lock costs little throughput; for more, run more
         # replicas (the queue form): every one serves every plan.
         self._library_lock = FairLock()
         self._rollouts = threading.BoundedSemaphore(settings.max_concurrent_rollouts)
+        self._stop = threading.Event()
+        self._poller: threading.Thread | None = None
+        self.start_preloading()
+        if self.queue is not None and settings.preload_poll_s > 0:
+            # queue form: a worker elsewhere stores the model; every replica loads it ahead on its own
+            self._poller = threading.Thread(target=self._poll_ready, name="planshift-preload", daemon=True)
+            self._poller.start()
 
     def _open(self, runner: LocalProcessRunner | None) -> None:
         s = self.settings
@@ -245,10 +263,16 @@ class Core:
         else:
             self.store.recovered = self.store.recover()
             self.runner = runner or LocalProcessRunner(
-                StoreJobEvents(self.store), max_running=s.max_concurrent_jobs, max_queued=s.max_queued_jobs,
-                timeout_s=s.job_timeout_s)
+                StoreJobEvents(self.store, on_artifact=self._preload_artifact), max_running=s.max_concurrent_jobs,
+                max_queued=s.max_queued_jobs, timeout_s=s.job_timeout_s)
 
     def close(self) -> None:
+        stop = getattr(self, "_stop", None)
+        if stop is not None:
+            stop.set()
+            if self._poller is not None:
+                self._poller.join(5)
+            self.preloaded.wait(60)  # the start-up loads read the store: let them finish first
         if self.runner is not None:
             for job_id in self.runner.shutdown():
                 try:
@@ -312,7 +336,8 @@ class Core:
                 log.warning("readiness: queue check failed", exc_info=True)
                 raise not_ready("the job queue is not reachable") from None
         return {"models": sum(models.values()), "models_corrupt": models.get("corrupt", 0),
-                "jobs_running": jobs["running"], "jobs_queued": jobs["queued"]}
+                "jobs_running": jobs["running"], "jobs_queued": jobs["queued"],
+                "preloading": not self.preloaded.is_set()}
 
     def check_free_space(self) -> None:
         """Embedded form: refuse work whose result could not be stored (507) when the data directory's
@@ -406,6 +431,13 @@ class Core:
                     stage, progress = self.queue.progress(job_id)
                     if stage is not None and progress is not None:
                         row = dataclasses.replace(row, stage=stage, progress=max(row.progress, progress))
+            if row.state == "succeeded" and self.queue is not None:
+                # queue form: a worker stored the model; the poll that sees the job done loads it, so
+                # that the plan its client sends next does not (a no-op once it is cached)
+                try:
+                    self.preload_row(self.store.get_model(row.model_id))
+                except st.NotFoundError:
+                    pass
             return row
         except st.NotFoundError as exc:
             raise ServiceError(404, str(exc), slug="not-found") from None
@@ -488,6 +520,9 @@ class Core:
         ``corrupt`` (for every replica) and is refused with 409.
         """
         cached = self._models.get(row.id)
+        if cached is None:
+            self.wait_loading(row.id)  # being loaded ahead: that load, not a second one
+            cached = self._models.get(row.id)
         if cached is not None and cached[0] == row.sha256:
             return cached[1]
         from planshift import Model, ModelFormatError

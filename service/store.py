@@ -190,10 +190,20 @@ class Store:
         return self._engine
 
     @contextmanager
-    def _tx(self) -> Iterator[Connection]:
-        """One write transaction, committed at the end, rolled back on any error."""
-        with self.engine.begin() as conn:
-            yield conn
+    def _tx(self, *, redoable: bool = False) -> Iterator[Connection]:
+        """One write transaction, committed at the end, rolled back on any error.
+
+        ``redoable``: a write the client can redo (SQLite commits it without waiting for the disk,
+        see :func:`service.db.make_engine`; PostgreSQL ignores it).
+        """
+        if not redoable:
+            with self.engine.begin() as conn:
+                yield conn
+            return
+        with self.engine.connect() as raw:
+            conn = raw.execution_options(planshift_redoable=True)
+            with conn.begin():
+                yield conn
 
     @contextmanager
     def _read(self) -> Iterator[Connection]:
@@ -385,7 +395,7 @@ class Store:
     # ------------------------------------------------------------------ plans
     def create_plan(self, *, model_id: str, request: dict[str, Any], plan: dict[str, Any]) -> PlanRow:
         plan_id = new_id("pln")
-        with self._tx() as c:
+        with self._tx(redoable=True) as c:
             if c.execute(sa.select(M.c.id).where(M.c.id == model_id, M.c.state == "ready")).first() is None:
                 raise ConflictError(f"model {model_id} is no longer ready")
             c.execute(P.insert().values(id=plan_id, model_id=model_id, request=dumps(request),
