@@ -178,7 +178,8 @@ def test_cancel_queued_job_never_starts(runner_factory, tmp_path):
 
 
 def test_timeout_stops_the_worker(runner_factory, tmp_path):
-    runner, rec = runner_factory(timeout_s=6.0)  # room for a spawned interpreter to start on a loaded machine (at 1.5 s it sometimes did not)
+    # room for the spawned interpreter to start on a loaded machine (at 1.5 s it sometimes had not)
+    runner, rec = runner_factory(timeout_s=6.0)
     runner.submit(JobSpec("t", f"{HERE}:sleep_job", {"pidfile": str(tmp_path / "t")}))
     pid = wait_pidfile(tmp_path / "t")
     assert "timeout" in rec.wait_for("failed", "t", timeout=30)[2]
