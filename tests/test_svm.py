@@ -275,6 +275,25 @@ def test_solver_not_reaching_tolerance_raises_with_osqp_status():
     assert "III.9" in str(info.value)
 
 
+def test_hard_dual_gets_a_certified_osqp_fallback_not_an_error():
+    """Issue 13: ADMM out of iterations on an ill-conditioned dual (nu = 1000, mode-j weight 20)
+    is no error when OSQP's restart (Ruiz scaling, fresh rho, warm start) certifies the answer."""
+    from planshift.boundary.svm.kernel import FeatureScaler, gaussian_kernel
+    from planshift.boundary.svm.qp import FALLBACK_KKT_TOL, solve_lsvm_dual
+    X, d = paper_like_boundary_data(300, seed=1, mode2_fraction=0.1)
+    S = FeatureScaler.fit(X, "isotropic").transform(X)
+    K, c = gaussian_kernel(S, S, 1.4), np.where(d > 0, 1.0, 20.0)
+    exact = solve_lsvm_dual(K, d, c, 1000.0, max_iter=100000)
+    with pytest.raises(SolverError) as info:  # the strict passes alone stall at 800 iterations
+        solve_lsvm_dual(K, d, c, 1000.0, max_iter=800, fallback=False)
+    assert info.value.status == "maximum iterations reached"
+    sol = solve_lsvm_dual(K, d, c, 1000.0, max_iter=800)
+    assert sol.status == "solved" and sol.fallback in ("restart", "looser certificate")
+    assert sol.natural_residual <= FALLBACK_KKT_TOL and sol.primal_residual <= FALLBACK_KKT_TOL
+    F = lambda w: K @ (d * w) + d @ w  # noqa: E731  (III.12 with offset, on the training points)
+    assert np.array_equal(np.sign(F(sol.w)), np.sign(F(exact.w)))
+
+
 # ----------------------------------------------------------------------- vs libsvm
 def test_balanced_accuracy_not_below_libsvm_on_paper_data():
     from sklearn import svm as sklearn_svm  # a declared test dependency: missing fails, never skips

@@ -177,7 +177,7 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
                   bias_scale: float = 1.0, solver_options: dict | None = None,
                   rounds: int | None = None, slack: float | None = None,
                   near_fraction: float = NEAR_FRACTION,
-                  extra_rounds: int | None = None) -> list[DualFit]:
+                  extra_rounds: int | None = None, final: bool = True) -> list[DualFit]:
     """Fit at one sigma and several nu (working-set rounds, warm starts).
 
     * ``n <= max_points`` (or ``max_points`` None): one QP on all points, the
@@ -220,6 +220,13 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
         Further rounds allowed while the working set holds every candidate
         but left-out points still violate their margin (default
         ``EXTRA_ROUNDS``; the search passes 0).
+    final : bool
+        False for fits that only rank (sigma, nu) in the search: every solve is
+        provisional (KKT residual ``ROUND0_KKT_TOL``, no strict re-solve of the
+        last round), since only the sign of F on held-out points is used; the
+        answer the user gets is always a ``final`` fit.  (Switching OSQP's
+        polish off here as well was measured to cost more ADMM iterations than
+        the polish it saves: 4775 against 3150 on the paper data.)
 
     Returns
     -------
@@ -245,6 +252,8 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
     extra_rounds = EXTRA_ROUNDS if extra_rounds is None else int(extra_rounds)
     slack = SLACK if slack is None else float(slack)
     if max_points is None or n <= max_points:
+        if not final:
+            opts = {**opts, "kkt_tol": max(kkt_tol, ROUND0_KKT_TOL), "max_passes": 2, "strict": False}
         return _fit_all(S, d, c, sigma, nus, bias_scale, opts)
     # No solve before the last one raises: round 0 may stop at a looser KKT
     # residual, refinement rounds at the user's.  The answer returned always
@@ -252,6 +261,8 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
     # (Capping the iterations of early rounds instead was measured to ruin the
     # ranking: an unconverged ADMM iterate is a poor F.)
     prov = {**opts, "kkt_tol": max(kkt_tol, ROUND0_KKT_TOL), "max_passes": 2, "strict": False}
+    if not final:
+        opts = dict(prov)  # ranking only: every round provisional
     # A refinement round only shapes the next working set; on an ill-conditioned
     # set (large nu and large importance weights) ADMM can stall, and five
     # passes of max_iter were measured to take 40 s at 1000 points.  Two passes
@@ -285,7 +296,7 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
             wtol = _SUPPORT_RTOL * max(float(w.max()) if w.size else 0.0, np.finfo(float).tiny)
             anchors_idle = ws.anchor is None or not np.any(w[ws.anchor] > wtol)
             certified = bool(r >= 1 and ws.exact and anchors_idle and n_viol == 0)
-            good = r >= 1 and sol.is_optimal(kkt_tol)
+            good = r >= 1 and (sol.is_optimal(kkt_tol) or not final)
             # While every candidate fits and only left-out violators stand between
             # this round and a certificate, more rounds converge to the full QP
             # (with few support vectors and large nu, two rounds often end a few

@@ -7,7 +7,7 @@ d = -1 (mode j).  :class:`BoundarySVM` learns the discrimination function
     F(x) = sum_k d_k w_k K(x, a_k) + b^2 sum_k d_k w_k            (III.12 + offset)
 
 with K the Gaussian kernel (III.7) and w the solution of the Lagrangian-SVM
-dual (III.9-III.10), solved by OSQP through qpsolvers
+dual (III.9-III.10), solved by OSQP through its own interface
 (:mod:`planshift.boundary.svm.qp`).  F > 0 means mode i, F < 0 mode j, F = 0 is the
 boundary that the boundary-curve (III-E) and via-point (III-G) NLPs use through
 :meth:`BoundarySVM.casadi_function`.

@@ -21,7 +21,10 @@ has c_k = 1.
 The classifier is F(x) = sum_k d_k w_k (K(x, a_k) + b^2), i.e. III.12 plus the
 offset -gamma = b^2 e^T D w that III.12 as printed leaves out.
 
-Only OSQP, through ``qpsolvers.solve_problem(..., solver="osqp")``, solves it.
+Only OSQP solves it, through its own Python interface (issue 13): one
+workspace per dual, so that a tighter rerun continues from ADMM's iterate (primal
+and dual) without a new set-up or factorisation, and a hard dual gets a
+fallback that still uses OSQP (:func:`solve_lsvm_dual`).
 """
 from __future__ import annotations
 
@@ -32,18 +35,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-from qpsolvers import Problem, solve_problem
+import osqp
 
 from planshift.errors import InvalidInputError, SolverError
 from planshift.boundary.svm.kernel import matvec
 
-_OSQP_DEFAULT_RHO = 0.1
 RHO_FACTOR = 0.3
 ADAPTIVE_RHO = True
 ADAPTIVE_RHO_INTERVAL = 50
 ADAPTIVE_RHO_TOLERANCE = 3.0
 # statuses whose iterate is still a usable provisional answer
 _PROVISIONAL_OK = ("solved inaccurate", "maximum iterations reached", "run time limit reached")
+# A hard dual (large nu, importance weights: ADMM stalls) is not an error to the
+# user: when the strict passes fail, the best iterate is accepted if its natural
+# KKT residual -- the certificate, in margin units -- is below this, i.e. every
+# margin d_k F(a_k) is right to a hundredth (the planner uses F's zero set, and a
+# point's class flips only where |F| < that).  See the fallback in solve_lsvm_dual.
+FALLBACK_KKT_TOL = 1e-2
 _TRIU_CACHE: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
@@ -152,9 +160,13 @@ class LSVMSolution:
         In units of the margin (the e in e^T w), so 1e-3 means margins are off by
         at most a thousandth.
     solve_time : float
-        Seconds spent in qpsolvers/OSQP.
+        Seconds OSQP reported for set-up, solve and polish.
     passes : int
         OSQP calls made (1, or more when the KKT check asked for a tighter rerun).
+    fallback : str
+        ``""`` when the strict passes met ``kkt_tol``; otherwise which OSQP fallback
+        gave the answer (``"looser certificate"``, ``"restart"``) -- its natural
+        residual is then at most :data:`FALLBACK_KKT_TOL`.
 
     Examples
     --------
@@ -174,6 +186,7 @@ class LSVMSolution:
     natural_residual: float = 0.0
     solve_time: float = 0.0
     passes: int = 1
+    fallback: str = ""
     extras: dict = field(default_factory=dict, repr=False)
 
     def is_optimal(self, tol: float = 1e-3) -> bool:
@@ -200,18 +213,51 @@ def _kkt(Q: np.ndarray, w_raw: np.ndarray) -> tuple[np.ndarray, dict]:
     return w, res
 
 
+def _osqp_workspace(Q: np.ndarray, settings: dict) -> osqp.OSQP:
+    """An OSQP workspace for min 1/2 w^T Q w - e^T w, w >= 0 (one factorisation)."""
+    m = Q.shape[0]
+    solver = osqp.OSQP()
+    try:
+        solver.setup(dense_triu_csc(Q), np.full(m, -1.0), sp.identity(m, format="csc"),
+                     np.zeros(m), np.full(m, np.inf), **settings)
+    except (ValueError, TypeError) as exc:  # OSQP setup error, e.g. non-convexity
+        raise SolverError(f"OSQP could not set up the boundary SVM dual: {exc}",
+                          solver="osqp", status="setup failed") from exc
+    return solver
+
+
+def _run(solver: osqp.OSQP) -> tuple[str, np.ndarray | None, object]:
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        # OSQP warns about raise_error and may print about polishing even with
+        # verbose off: keep stdout clean for the CLI and the service.
+        warnings.simplefilter("ignore")
+        res = solver.solve(raise_error=False)
+    x = None if res.x is None else np.array(res.x, dtype=float)
+    return str(res.info.status), x, res.info
+
+
 def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
                     bias_scale: float = 1.0, initvals: np.ndarray | None = None,
                     eps: float = 1e-4, max_iter: int = 10000, polish: bool = True,
                     kkt_tol: float | None = 1e-3, max_passes: int = 5,
-                    osqp_settings: dict | None = None, strict: bool = True) -> LSVMSolution:
+                    osqp_settings: dict | None = None, strict: bool = True,
+                    fallback: bool = True) -> LSVMSolution:
     """Solve the LSVM dual (III.9) with OSQP and check the answer.
 
     OSQP's own stopping test is relative to the size of Q w, which for a
     kernel matrix can be large; so after OSQP reports ``solved`` we also check
     the natural KKT residual ||min(w, Qw - e)||_inf against ``kkt_tol`` and, if
-    it is too large, rerun OSQP warm-started with a tolerance ten times tighter
-    (at most ``max_passes`` calls in all).
+    it is too large, rerun OSQP in the same workspace (ADMM continues from its
+    primal and dual iterate, no new factorisation) with a tolerance ten times
+    tighter (at most ``max_passes`` calls in all).
+
+    When those passes fail (ADMM out of iterations, "solved inaccurate", or a
+    residual still above ``kkt_tol``) and ``fallback`` is on, OSQP gets two more
+    chances, and the answer is accepted only with a certificate: (1) the best
+    iterate so far, if its natural residual is at most
+    :data:`FALLBACK_KKT_TOL`; (2) a restart in a fresh workspace with OSQP's
+    Ruiz equilibration and a fresh step size, warm-started from that iterate,
+    with the same certificate.  ``LSVMSolution.fallback`` says which.
 
     Parameters
     ----------
@@ -239,6 +285,8 @@ def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
         False accepts "solved inaccurate" and "maximum iterations reached" (the
         iterate is returned with its residuals): only for provisional solves
         whose answer never reaches the user.
+    fallback : bool
+        Try the certified fallbacks above before raising.
 
     Returns
     -------
@@ -251,7 +299,8 @@ def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
     SolverError
         OSQP did not report ``solved`` (status attached, e.g. ``"maximum
         iterations reached"``), returned non-finite numbers, or the KKT check
-        still failed after ``max_passes`` calls.  Never returns None.
+        still failed after ``max_passes`` calls and the fallbacks.  Never
+        returns None.
 
     Examples
     --------
@@ -268,7 +317,7 @@ def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
     Q = lsvm_hessian(K, d, c, nu, bias_scale)
     settings = {
         "eps_abs": eps, "eps_rel": eps, "max_iter": int(max_iter),
-        "polishing": bool(polish),
+        "polishing": bool(polish), "verbose": False,
         # Measured on these duals (bench/README.md): Ruiz equilibration did not
         # reduce the ADMM iterations; a start rho from the spectrum (admm_rho)
         # matters most, and letting OSQP adapt it rarely (every 50 iterations,
@@ -279,62 +328,86 @@ def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
     }
     if osqp_settings:
         settings.update(osqp_settings)
-    if "rho" in settings:
-        alpha = 1.0
-    else:
-        # OSQP's Python interface factorises once with its default rho and again
-        # if rho is passed.  Scaling the objective by alpha leaves the minimiser
-        # unchanged and is the same ADMM as rho / alpha on the original, so we
-        # scale instead of passing rho: one factorisation saved per solve.
-        alpha = _OSQP_DEFAULT_RHO / admm_rho(Q, float(np.min(1.0 / (nu * c))), RHO_FACTOR)
-        settings["eps_abs"] = settings["eps_abs"] * alpha  # dual residual scales by alpha
-    problem = Problem(dense_triu_csc(alpha * Q), np.full(m, -alpha), lb=np.zeros(m))
-    x0 = None if initvals is None else np.maximum(np.asarray(initvals, float), 0.0)
+    if "rho" not in settings:
+        # OSQP's own interface takes rho at set-up: one factorisation.
+        settings["rho"] = admm_rho(Q, float(np.min(1.0 / (nu * c))), RHO_FACTOR)
+    solver = _osqp_workspace(Q, settings)
+    if initvals is not None:
+        solver.warm_start(x=np.maximum(np.asarray(initvals, float), 0.0))
     total_iter, total_time, passes = 0, 0.0, 0
+    best = None  # (natural residual, w, res, status, polished) of the best finite iterate
+    accepted = False
     while True:
         passes += 1
-        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-            # qpsolvers warns on failure (we raise instead), and OSQP prints a
-            # note about polishing even with verbose off: keep stdout clean for
-            # the CLI and the service.
-            warnings.simplefilter("ignore")
-            try:
-                sol = solve_problem(problem, solver="osqp", initvals=x0, **settings)
-            except ValueError as exc:  # OSQP setup error, e.g. non-convexity
-                raise SolverError(f"OSQP could not set up the boundary SVM dual: {exc}",
-                                  solver="osqp", status="setup failed") from exc
-        info = sol.extras["info"]
-        status = str(info.status)
+        status, x, info = _run(solver)
         total_iter += int(info.iter)
-        total_time += float((sol.build_time or 0.0) + (sol.solve_time or 0.0))
-        if not sol.found and not (not strict and status in _PROVISIONAL_OK and sol.x is not None):
-            raise SolverError(
-                f"OSQP did not solve the boundary SVM dual (III.9) on {m} points: status "
-                f"{status!r} after {info.iter} iterations (max_iter={settings['max_iter']}, "
-                f"eps_rel={settings['eps_rel']:g})", solver="osqp", status=status)
-        x = np.asarray(sol.x, dtype=float)
-        if x.shape != (m,) or not np.all(np.isfinite(x)):
-            raise SolverError("OSQP returned a non-finite solution for the boundary SVM dual",
-                              solver="osqp", status=status)
+        total_time += float(info.run_time)
+        if x is None or x.shape != (m,) or not np.all(np.isfinite(x)):
+            if status == "solved":
+                raise SolverError("OSQP returned a non-finite solution for the boundary SVM dual",
+                                  solver="osqp", status=status)
+            break
         w, res = _kkt(Q, x)
         polished = int(getattr(info, "status_polish", 0)) == 1
-        if kkt_tol is None or (res["natural_residual"] <= kkt_tol
-                               and res["primal_residual"] <= kkt_tol):
+        resid = max(res["natural_residual"], res["primal_residual"])
+        if best is None or resid < best[0]:
+            best = (resid, w, res, status, polished)
+        usable = status == "solved" or (not strict and status in _PROVISIONAL_OK)
+        if usable and (kkt_tol is None or resid <= kkt_tol):
+            accepted = True
             break
+        if status != "solved" and strict:
+            break  # ADMM stalled at this tolerance: tightening it will not help
         if passes >= max_passes:
-            if not strict:
-                break  # provisional: the best iterate is good enough to rank points
-            raise SolverError(
-                f"OSQP reported {status!r} but the boundary SVM dual's KKT residual "
-                f"{res['natural_residual']:.3g} exceeds {kkt_tol:g} after {passes} passes",
-                solver="osqp", status=status)
-        # Continue from where ADMM stopped with a tighter tolerance.
-        x0 = w
+            if not strict and usable:
+                accepted = True  # provisional: the best iterate is good enough to rank points
+            break
+        # Continue from where ADMM stopped (same workspace: warm primal and dual) tighter.
         settings["eps_abs"] *= 0.1
         settings["eps_rel"] *= 0.1
+        solver.update_settings(eps_abs=settings["eps_abs"], eps_rel=settings["eps_rel"])
+    how = ""
+    if accepted:
+        if not strict and best[0] < resid:  # provisional: the best iterate of the passes
+            _, w, res, status, polished = best
+    else:
+        w, res, status, polished, how = _fallback(Q, best, settings, fallback, m, status, passes, total_iter)
+        total_iter += int(res.pop("iterations", 0))
     return LSVMSolution(
         w=w, status=status, iterations=total_iter, polished=polished,
         objective=res["objective"], primal_residual=res["primal_residual"],
         dual_residual=res["dual_residual"], complementarity=res["complementarity"],
         natural_residual=res["natural_residual"], solve_time=total_time, passes=passes,
-        extras={"osqp_settings": dict(settings), "objective_scale": alpha})
+        fallback=how, extras={"osqp_settings": dict(settings)})
+
+
+def _fallback(Q, best, settings, enabled, m, status, passes, iters):
+    """The certified OSQP fallbacks of :func:`solve_lsvm_dual`, or the SolverError."""
+    if enabled and best is not None and best[0] <= FALLBACK_KKT_TOL:
+        _, w, res, st, pol = best
+        return w, dict(res), "solved", pol, "looser certificate"
+    if enabled and settings["max_iter"] > 50:
+        # Restart: Ruiz equilibration and a fresh rho (the ill-conditioned
+        # direction is usually a few heavily weighted points), warm-started.
+        again = {**settings, "scaling": 10, "adaptive_rho_interval": 0, "polishing": True,
+                 "eps_abs": 1e-5, "eps_rel": 1e-5}
+        again.pop("rho", None)
+        solver = _osqp_workspace(Q, again)
+        if best is not None:
+            solver.warm_start(x=best[1])
+        st, x, info = _run(solver)
+        if x is not None and x.shape == (m,) and np.all(np.isfinite(x)):
+            w, res = _kkt(Q, x)
+            resid = max(res["natural_residual"], res["primal_residual"])
+            if resid <= FALLBACK_KKT_TOL:
+                res["iterations"] = int(info.iter)
+                return w, res, "solved", int(getattr(info, "status_polish", 0)) == 1, "restart"
+    if status == "solved" and best is not None:
+        raise SolverError(
+            f"OSQP reported {status!r} but the boundary SVM dual's KKT residual "
+            f"{best[2]['natural_residual']:.3g} exceeds the tolerance after {passes} passes",
+            solver="osqp", status=status)
+    raise SolverError(
+        f"OSQP did not solve the boundary SVM dual (III.9) on {m} points: status "
+        f"{status!r} after {iters} iterations (max_iter={settings['max_iter']}, "
+        f"eps_rel={settings['eps_rel']:g})", solver="osqp", status=status)

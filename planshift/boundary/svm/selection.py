@@ -191,7 +191,7 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                                      max_points=search_points, rng=np.random.default_rng(seed + f),
                                      bias_scale=bias_scale, solver_options=solver_options,
                                      rounds=SEARCH_ROUNDS, near_fraction=near_fraction,
-                                     extra_rounds=0)
+                                     extra_rounds=0, final=False)
                 for j, fit in enumerate(fits):
                     oof[j, va] = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
                     n_sup[j] += len(fit.support)
