@@ -6,8 +6,13 @@ Prints one JSON line per seed on stdout::
      "explore3_s": 1.0, "groups": 3}
 
 (the phases are whatever ``model.timings`` holds), then a final line with the median of each
-column over the seeds and whether the target holds: median total under 20 s on this 2-core
-machine.  Seeds run one after another in this process, so the numbers are for one core busy
+column over the seeds and whether the targets hold (issue 13): median CPU at most 4 s and at
+most 20x the simulator floor.  ``sim_steps`` counts the DART control steps the learn took
+(``World.step`` calls, counted by this script); ``floor_cpu_s`` is the CPU time of the same
+number of ``World.step`` calls alone (random joint steps in a fresh paper world, measured in the
+same run right after the learn) and ``floor_ratio`` = ``cpu_s`` / ``floor_cpu_s``.  With
+``--scaling`` a last line learns seed ``--scaling-seed`` at 1x and at 4x the default budget and
+prints the CPU ratio (cost must grow at most linearly: ratio <= 4).  Seeds run one after another in this process, so the numbers are for one core busy
 with learning; anything else running on the machine shows up in ``total_s`` (wall) but hardly
 in ``cpu_s`` (this process's CPU time), so a gap between the two means a loaded machine.
 
@@ -32,10 +37,47 @@ from planshift.world.babble import babble  # noqa: E402
 from planshift.cli.demo import stdout_to_stderr  # noqa: E402
 from planshift.learning.protocol import learn  # noqa: E402
 
-TARGET_S = 20.0
-
+import numpy as np  # noqa: E402
 
 from planshift.cli.progress import LearnBar  # noqa: E402
+from planshift.learning.protocol import Budget  # noqa: E402
+from planshift.world.simulator import World  # noqa: E402
+
+TARGET_CPU_S = 4.0
+TARGET_FLOOR_RATIO = 20.0
+_STEPS = [0]
+_step = World.step
+
+
+def _counting_step(self, dtheta):
+    _STEPS[0] += 1
+    return _step(self, dtheta)
+
+
+World.step = _counting_step  # bench-only instrumentation: how many DART steps a learn takes
+
+
+def sim_floor(steps: int, seed: int) -> float:
+    """CPU seconds of ``steps`` World.step calls alone (random joint steps, resets every 500)."""
+    world = World("paper")
+    rng = np.random.default_rng(seed)
+    world.reset(seed=seed)
+    m = world.scene.max_joint_step
+    c0 = time.process_time()
+    for k in range(steps):
+        if k and k % 500 == 0:
+            world.reset(seed=seed + k)
+        _step(world, rng.uniform(-m, m, world.n_joints))
+    return time.process_time() - c0
+
+
+def timed_learn(seed: int, budget=None, quiet=True, label=""):
+    """(model, wall s, cpu s, DART steps) of one learn."""
+    _STEPS[0] = 0
+    t0, c0 = time.perf_counter(), time.process_time()
+    with stdout_to_stderr(), LearnBar(quiet=quiet, label=label) as bar:
+        model = learn("paper", seed=seed, budget=budget, progress=bar)  # stdout is for the JSON lines only
+    return model, time.perf_counter() - t0, time.process_time() - c0, _STEPS[0]
 
 
 def main(argv=None) -> int:
@@ -44,19 +86,22 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="seeds 0-2 only")
     ap.add_argument("--no-cache", action="store_true", help="do not write the models to the tasks.py cache")
     ap.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    ap.add_argument("--scaling", action="store_true", help="also learn at 1x and 4x the default budget")
+    ap.add_argument("--scaling-seed", type=int, default=0)
     args = ap.parse_args(argv)
     seeds = [0, 1, 2] if args.quick else parse_seeds(args.seeds)
     src = source_hash()
     babble("paper", 200, 0)  # warm-up: the first DART world pays one-off costs a user pays once per process
     rows = []
     for k, seed in enumerate(seeds):
-        t0, c0 = time.perf_counter(), time.process_time()
-        with stdout_to_stderr(), LearnBar(quiet=args.quiet, label=f"seed {seed} ({k + 1}/{len(seeds)})") as bar:
-            model = learn("paper", seed=seed, progress=bar)  # stdout is for the JSON lines only
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        model, wall, cpu, steps = timed_learn(seed, quiet=args.quiet, label=f"seed {seed} ({k + 1}/{len(seeds)})")
+        floor = sim_floor(steps, seed)
         row = {"seed": seed, "total_s": round(float(model.timings.get("total_s", wall)), 3)}
         row.update({k: v for k, v in model.timings.items() if k != "total_s"})
         row["cpu_s"] = round(cpu, 3)  # CPU time of this process: what wall time would be on an idle machine
+        row["sim_steps"] = steps
+        row["floor_cpu_s"] = round(floor, 3)
+        row["floor_ratio"] = round(cpu / floor, 1)
         row["groups"] = len(model.groups)
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -64,8 +109,21 @@ def main(argv=None) -> int:
             model.save(cache_path(seed, src))
     cols = [k for k in rows[0] if k not in ("seed",)]
     med = {k: round(float(statistics.median(r[k] for r in rows if k in r)), 3) for k in cols}
-    print(json.dumps({"seed": "median", "seeds": seeds, **med, "max_total_s": max(r["total_s"] for r in rows),
-                      "target_total_s": TARGET_S, "meets_target": med["total_s"] < TARGET_S}), flush=True)
+    print(json.dumps({"seed": "median", "seeds": seeds, **med, "max_cpu_s": max(r["cpu_s"] for r in rows),
+                      "target_cpu_s": TARGET_CPU_S, "target_floor_ratio": TARGET_FLOOR_RATIO,
+                      "meets_target": med["cpu_s"] <= TARGET_CPU_S and med["floor_ratio"] <= TARGET_FLOOR_RATIO}),
+          flush=True)
+    if args.scaling:
+        b1 = Budget()
+        b4 = Budget(babble_steps=4 * b1.babble_steps, explore2_steps=4 * b1.explore2_steps,
+                    explore3_steps=4 * b1.explore3_steps, frontier_steps=4 * b1.frontier_steps)
+        out = {"scaling_seed": args.scaling_seed}
+        for name, b in (("1x", b1), ("4x", b4)):
+            _, wall, cpu, steps = timed_learn(args.scaling_seed, budget=b, quiet=args.quiet, label=f"budget {name}")
+            out.update({f"cpu_s_{name}": round(cpu, 3), f"wall_s_{name}": round(wall, 3), f"sim_steps_{name}": steps})
+        out["cpu_ratio_4x_1x"] = round(out["cpu_s_4x"] / out["cpu_s_1x"], 2)
+        out["linear"] = out["cpu_ratio_4x_1x"] <= 4.0
+        print(json.dumps(out), flush=True)
     return 0
 
 
