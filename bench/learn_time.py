@@ -9,8 +9,8 @@ Prints one JSON line per seed on stdout::
 column over the seeds and whether the targets hold (issue 13): median CPU at most 4 s and at
 most 20x the simulator floor.  ``sim_steps`` counts the DART control steps the learn took
 (``World.step`` calls, counted by this script); ``floor_cpu_s`` is the CPU time of the same
-number of ``World.step`` calls alone (random joint steps in a fresh paper world, measured in the
-same run right after the learn) and ``floor_ratio`` = ``cpu_s`` / ``floor_cpu_s``.  With
+number of ``World.step`` calls alone (measured in the
+same run right after the learn: babbling that many steps, as ``bench/sim_throughput.py`` does) and ``floor_ratio`` = ``cpu_s`` / ``floor_cpu_s``.  With
 ``--scaling`` a last line learns seed ``--scaling-seed`` at 1x and at 4x the default budget and
 prints the CPU ratio (cost must grow at most linearly: ratio <= 4).  Seeds run one after another in this process, so the numbers are for one core busy
 with learning; anything else running on the machine shows up in ``total_s`` (wall) but hardly
@@ -58,16 +58,13 @@ World.step = _counting_step  # bench-only instrumentation: how many DART steps a
 
 
 def sim_floor(steps: int, seed: int) -> float:
-    """CPU seconds of ``steps`` World.step calls alone (random joint steps, resets every 500)."""
-    world = World("paper")
-    rng = np.random.default_rng(seed)
-    world.reset(seed=seed)
-    m = world.scene.max_joint_step
+    """CPU seconds of simulating ``steps`` control steps alone: babbling on a fresh paper world.
+
+    That is what ``bench/sim_throughput.py`` measures as the simulator's speed: DART plus the
+    least Python a control step needs (resets every episode, correlated random joint steps).
+    """
     c0 = time.process_time()
-    for k in range(steps):
-        if k and k % 500 == 0:
-            world.reset(seed=seed + k)
-        _step(world, rng.uniform(-m, m, world.n_joints))
+    babble("paper", steps, seed)
     return time.process_time() - c0
 
 

@@ -25,10 +25,23 @@ otherwise ``paper-synthetic``, the stand-in of
 :func:`planshift.boundary.svm.synth.shell_data` (3-D, 10 % minority, noisy curved
 boundary), each with a 20,000-point test set from another seed.
 
+With ``--search`` (issue 13) it instead times the whole boundary fit with its automatic sigma
+and nu -- ``BoundarySVM().fit`` -- against what a user would otherwise write:
+scikit-learn's ``GridSearchCV(SVC(kernel="rbf", class_weight="balanced"),
+scoring="balanced_accuracy")`` over the same grid (gamma = 1/sigma^2, C = nu) and the same
+fold (a ``PredefinedSplit`` holding out exactly the points our search holds out), refit on
+all training points, on our scaled features.  CPU time (``time.process_time``) of both,
+alternating ``--repeats`` times; ``search_ratio`` is the median of ours / GridSearchCV.  Data
+sets: ``paper`` and the boundaries of a model learned on the paper scene (``learned-<i>-<j>``,
+seed ``--learn-seed``, its B_ij as the learn last fitted it, split 70/30 stratified), ours in
+the configuration learning uses (``max_points=1000, near_fraction=0``) and, for ``paper``, with
+the defaults too.
+
 Usage::
 
     PYTHONPATH=. python bench/svm_vs_libsvm.py [--repeats 5] [--datasets paper,synthetic-3000]
     PYTHONPATH=. python bench/svm_vs_libsvm.py --grid --datasets paper   # every (sigma, nu)
+    PYTHONPATH=. python bench/svm_vs_libsvm.py --search --repeats 3       # vs GridSearchCV(SVC)
 """
 from __future__ import annotations
 
@@ -142,13 +155,108 @@ def run_grid(name: str, repeats: int, seed: int = 0):
             }
 
 
+def learned_boundaries(seed: int) -> list:
+    """(label, X, d) of every boundary a default learn on the paper scene fits last."""
+    import planshift.learning.protocol as protocol
+    from planshift.cli.demo import stdout_to_stderr
+    seen = {}
+    orig = protocol._fit_boundary
+
+    def record(disc, settings, seed_, modes, pusher, pushed, x, d, *rest):
+        seen[(modes[0], modes[1])] = (np.array(x, float), np.array(d, float))
+        return orig(disc, settings, seed_, modes, pusher, pushed, x, d, *rest)
+
+    protocol._fit_boundary = record
+    try:
+        with stdout_to_stderr():
+            protocol.learn("paper", seed=seed)
+    finally:
+        protocol._fit_boundary = orig
+    return [(f"learned-{i}-{j}", X, d) for (i, j), (X, d) in sorted(seen.items())]
+
+
+def run_search(label: str, X, d, Xt, dt, repeats: int, configs: dict, seed: int = 0) -> dict:
+    """Our fit with automatic sigma, nu against GridSearchCV(SVC) on the same grid and fold."""
+    from sklearn.model_selection import GridSearchCV, PredefinedSplit
+    from planshift.boundary.svm.kernel import FeatureScaler
+    from planshift.boundary.svm.selection import NU_GRID, SIGMA_GRID
+    S = FeatureScaler.fit(X, "isotropic").transform(X)
+    St = FeatureScaler.fit(X, "isotropic").transform(Xt)
+    # our search's held-out points: the first draw of its Generator (select_hyperparameters)
+    _, va = stratified_split(d, 0.25, np.random.default_rng(seed))
+    test_fold = np.full(len(d), -1)
+    test_fold[va] = 0
+    grid = {"gamma": [1.0 / s**2 for s in SIGMA_GRID], "C": list(NU_GRID)}
+    times = {k: [] for k in configs}
+    times["gridsearch"] = []
+    fitted = {}
+    for _ in range(repeats):
+        for name, kw in configs.items():
+            c0 = time.process_time()
+            fitted[name] = BoundarySVM(random_state=seed, **kw).fit(X, d)
+            times[name].append(time.process_time() - c0)
+        c0 = time.process_time()
+        gs = GridSearchCV(SVC(kernel="rbf", class_weight="balanced"), grid, scoring="balanced_accuracy",
+                          cv=PredefinedSplit(test_fold), refit=True, n_jobs=1).fit(S, d)
+        times["gridsearch"].append(time.process_time() - c0)
+    g = np.array(times["gridsearch"])
+    row = {"dataset": label, "n": int(len(d)), "minority_fraction": round(float(np.mean(d == -1)), 4),
+           "gridsearch_cpu_s": round(float(np.median(g)), 4),
+           "gridsearch_bacc": round(balanced_accuracy(dt, gs.predict(St).astype(int)), 4),
+           "gridsearch_sigma": round(float(gs.best_params_["gamma"]) ** -0.5, 3),
+           "gridsearch_nu": gs.best_params_["C"]}
+    for name in configs:
+        row[f"{name}_cpu_s"] = round(float(np.median(times[name])), 4)
+        row[f"{name}_search_ratio"] = round(float(np.median(np.array(times[name]) / g)), 2)
+        row[f"{name}_bacc"] = round(balanced_accuracy(dt, fitted[name].predict(Xt)), 4)
+        row[f"{name}_sigma_nu"] = [fitted[name].sigma_, fitted[name].nu_]
+    row["repeats"] = repeats
+    return row
+
+
+def run_fixed_cpu(name: str, repeats: int, seed: int = 0) -> dict:
+    """The fixed-(sigma, nu) fit of run(), timed in CPU seconds (the issue-13 ratio)."""
+    label, X, d, Xt, dt = load_dataset(name)
+    auto = BoundarySVM(random_state=seed).fit(X, d)
+    sigma, nu = auto.sigma_, auto.nu_
+    S = auto.scaler_.transform(X)
+    ours_t, lib_t = [], []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        BoundarySVM(sigma=sigma, nu=nu, random_state=seed).fit(X, d)
+        ours_t.append(time.process_time() - c0)
+        c0 = time.process_time()
+        SVC(kernel="rbf", gamma=1.0 / sigma**2, C=nu, class_weight="balanced").fit(S, d)
+        lib_t.append(time.process_time() - c0)
+    return {"dataset": label, "fixed_sigma_nu": [sigma, nu], "ours_cpu_s": round(float(np.median(ours_t)), 4),
+            "libsvm_cpu_s": round(float(np.median(lib_t)), 4),
+            "fixed_ratio": round(float(np.median(np.array(ours_t) / np.array(lib_t))), 2), "repeats": repeats}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--datasets", default="paper,synthetic-1000,synthetic-3000,synthetic-10000")
     ap.add_argument("--grid", action="store_true",
                     help="instead: ours and libsvm at every (sigma, nu) of the search grid")
+    ap.add_argument("--search", action="store_true",
+                    help="instead: our automatic sigma, nu + fit against GridSearchCV(SVC), CPU time")
+    ap.add_argument("--learn-seed", type=int, default=0, help="seed of the learned model (--search)")
     args = ap.parse_args(argv)
+    if args.search:
+        learn_cfg = {"max_points": 1000, "near_fraction": 0.0}
+        _, X, d, Xt, dt = load_dataset("paper")
+        print(json.dumps(run_fixed_cpu("paper", args.repeats)), flush=True)
+        print(json.dumps(run_search("paper", X, d, Xt, dt, args.repeats,
+                                    {"ours_default": {}, "ours_learn": learn_cfg})), flush=True)
+        for label, X, d in learned_boundaries(args.learn_seed):
+            tr, te = stratified_split(d, 0.3, np.random.default_rng(12))
+            if min(np.sum(d[tr] == -1), np.sum(d[te] == -1)) < 5:
+                print(json.dumps({"dataset": label, "n": int(len(d)), "skipped": "too few mode-j points"}))
+                continue
+            print(json.dumps(run_search(label, X[tr], d[tr], X[te], d[te], args.repeats,
+                                        {"ours_learn": learn_cfg})), flush=True)
+        return
     if args.grid:
         for name in args.datasets.split(","):
             for row in run_grid(name.strip(), max(1, min(args.repeats, 3))):

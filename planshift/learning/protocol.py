@@ -37,6 +37,7 @@ from planshift.modes.discovery import ModeDiscovery
 from planshift.learning.reach import ReachDatabase, TransitionTracker
 from planshift.world.scene import Scene, load_scene
 from planshift.boundary.svm.estimator import BoundarySVM
+from planshift.boundary.svm.selection import NU_GRID, SIGMA_GRID
 from planshift.world.simulator import World
 
 MAX_STEPS = 100_000
@@ -317,7 +318,8 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
         def curves(f, *, _base=done, _w=w):
             report(0.02 + 0.98 * (_base + _w * (0.85 + 0.15 * f)) / total)
 
-        boundaries[(p, h)] = _fit_boundary(disc, settings, seed, modes, p, h, x, d, contacts, part, curves)
+        boundaries[(p, h)] = _fit_boundary(disc, settings, seed, modes, p, h, x, d, contacts, part, curves,
+                                           prev=boundaries.get((p, h)))
         done += w
         report(0.02 + 0.98 * done / total)
     report(1.0)
@@ -325,20 +327,34 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
                  boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}))
 
 
-def _fit_boundary(disc, settings, seed, modes, pusher, pushed, x, d, contacts, part, curves) -> Boundary:
+def _near(grid, value) -> list[float]:
+    """The grid value nearest ``value`` (in log scale) and its two neighbours."""
+    i = int(np.argmin(np.abs(np.log(np.asarray(grid, float)) - np.log(value))))
+    return [float(v) for v in grid[max(0, i - 1):i + 2]]
+
+
+def _fit_boundary(disc, settings, seed, modes, pusher, pushed, x, d, contacts, part, curves,
+                  prev: Boundary | None = None) -> Boundary:
     """The SVM, the contacts and the curves of one boundary B_ij (III.6–III.9, III-E).
 
     ``modes`` is the (lower, upper) pair of the link's own chain; ``x``, ``d`` and ``contacts``
     (y_prev, y of the upper modes' steps) pool every chain the link can end.  ``part`` and
-    ``curves`` report the progress of the SVM and of the curves.
+    ``curves`` report the progress of the SVM and of the curves.  ``prev``: the same boundary
+    as the previous fit learned it; its refit searches sigma and nu only next to the previous
+    choice (3 x 3 of the 6 x 4 grid: issue 13, the search is most of a refit's cost, and the
+    data of step 4 are those of step 2 plus exploration's few hundred steps).
     """
+    grids = {}
+    if prev is not None and getattr(prev.svm, "sigma_", None) is not None:
+        grids = {"sigma_grid": _near(SIGMA_GRID, prev.svm.sigma_), "nu_grid": _near(NU_GRID, prev.svm.nu_)}
     groups = disc.groups_
     # The planner and mode keeping use F's shape near the contacts, which
     # held-out accuracy does not measure: with the SVM's faster defaults
     # (400 points, nearest-first subsampling) random disc targets
     # succeeded 48-49 / 60 instead of 55 / 60 over seeds 0-19
     # (bench/README.md), so learning keeps the validated working sets.
-    svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS, near_fraction=0.0).fit(x, d, progress=part)
+    svm = BoundarySVM(random_state=seed, max_points=LEARN_MAX_POINTS, near_fraction=0.0,
+                      **grids).fit(x, d, progress=part)
     F = svm.decision_function(x)
     b = Boundary(lower=modes[0], upper=modes[1], pusher=pusher, pushed=pushed,
                  pusher_cols=list(groups[pusher]), pushed_cols=list(groups[pushed]), svm=svm,
