@@ -288,10 +288,25 @@ def test_hard_dual_gets_a_certified_osqp_fallback_not_an_error():
         solve_lsvm_dual(K, d, c, 1000.0, max_iter=800, fallback=False)
     assert info.value.status == "maximum iterations reached"
     sol = solve_lsvm_dual(K, d, c, 1000.0, max_iter=800)
-    assert sol.status == "solved" and sol.fallback in ("restart", "looser certificate")
+    assert sol.status == "solved" and sol.fallback in ("working-set restart", "restart", "looser certificate")
     assert sol.natural_residual <= FALLBACK_KKT_TOL and sol.primal_residual <= FALLBACK_KKT_TOL
     F = lambda w: K @ (d * w) + d @ w  # noqa: E731  (III.12 with offset, on the training points)
     assert np.array_equal(np.sign(F(sol.w)), np.sign(F(exact.w)))
+
+
+def test_real_hard_dual_is_certified_by_a_working_set_restart():
+    """Issue 13: the final dual of `planshift learn --seed 0 --permute 0 --noise 0.001` (202 points,
+    nu = 1000, 6 support vectors; tests/data/hard_dual_202.npz holds K, d, c, nu) stalls ADMM at
+    "solved inaccurate" after max_iter; OSQP on its support and KKT violators certifies it."""
+    from planshift.boundary.svm.qp import solve_lsvm_dual
+    with np.load(Path(__file__).parent / "data" / "hard_dual_202.npz") as z:
+        K, d, c, nu = z["K"], z["d"], z["c"], float(z["nu"])
+    with pytest.raises(SolverError) as info:
+        solve_lsvm_dual(K, d, c, nu, fallback=False)
+    assert info.value.status == "solved inaccurate"
+    sol = solve_lsvm_dual(K, d, c, nu)
+    assert sol.fallback == "working-set restart" and sol.is_optimal(1e-3)
+    assert int(np.sum(sol.w > 1e-9 * sol.w.max())) == 6
 
 
 # ----------------------------------------------------------------------- vs libsvm

@@ -165,8 +165,9 @@ class LSVMSolution:
         OSQP calls made (1, or more when the KKT check asked for a tighter rerun).
     fallback : str
         ``""`` when the strict passes met ``kkt_tol``; otherwise which OSQP fallback
-        gave the answer (``"looser certificate"``, ``"restart"``) -- its natural
-        residual is then at most :data:`FALLBACK_KKT_TOL`.
+        gave the answer: ``"working-set restart"`` (natural residual within the
+        requested tolerance), ``"looser certificate"`` or ``"restart"`` (within
+        :data:`FALLBACK_KKT_TOL`).
 
     Examples
     --------
@@ -252,12 +253,14 @@ def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
     tighter (at most ``max_passes`` calls in all).
 
     When those passes fail (ADMM out of iterations, "solved inaccurate", or a
-    residual still above ``kkt_tol``) and ``fallback`` is on, OSQP gets two more
-    chances, and the answer is accepted only with a certificate: (1) the best
-    iterate so far, if its natural residual is at most
-    :data:`FALLBACK_KKT_TOL`; (2) a restart in a fresh workspace with OSQP's
-    Ruiz equilibration and a fresh step size, warm-started from that iterate,
-    with the same certificate.  ``LSVMSolution.fallback`` says which.
+    residual still above ``kkt_tol``) and ``fallback`` is on, OSQP gets more
+    chances, and an answer is accepted only with a certificate on all points:
+    (1) a working-set restart -- OSQP on the best iterate's support and KKT
+    violators, repeated (:func:`_working_set_restart`), accepted within
+    ``kkt_tol``; (2) the best iterate so far, if its natural residual is at
+    most :data:`FALLBACK_KKT_TOL`; (3) a restart in a fresh workspace with
+    OSQP's Ruiz equilibration and a fresh step size, warm-started from that
+    iterate, with the same certificate.  ``LSVMSolution.fallback`` says which.
 
     Parameters
     ----------
@@ -371,7 +374,8 @@ def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
         if not strict and best[0] < resid:  # provisional: the best iterate of the passes
             _, w, res, status, polished = best
     else:
-        w, res, status, polished, how = _fallback(Q, best, settings, fallback, m, status, passes, total_iter)
+        w, res, status, polished, how = _fallback(Q, best, settings, fallback, m, status, passes, total_iter,
+                                                  kkt_tol if kkt_tol is not None else FALLBACK_KKT_TOL)
         total_iter += int(res.pop("iterations", 0))
     return LSVMSolution(
         w=w, status=status, iterations=total_iter, polished=polished,
@@ -381,8 +385,56 @@ def solve_lsvm_dual(K: np.ndarray, d: np.ndarray, c: np.ndarray, nu: float, *,
         fallback=how, extras={"osqp_settings": dict(settings)})
 
 
-def _fallback(Q, best, settings, enabled, m, status, passes, iters):
+def _working_set_restart(Q, w, settings, kkt_tol, rounds: int = 4):
+    """OSQP on the support of ``w`` plus the points violating their KKT condition, repeated.
+
+    The duals that stall are those with large nu and few support vectors (a 202-point dual
+    of a noisy, permuted paper learn: 6 support vectors, ADMM needed 14,000 iterations):
+    restricted to the candidates, the QP is a few dozen points, far better conditioned
+    and cheap per iteration.  Points left out keep w_k = 0, which is optimal for the full
+    QP exactly when their g_k = (Q w - e)_k >= 0: the natural residual on *all* points is
+    the certificate.  Returns (w, kkt dict, iterations) of the best round, or None.
+    """
+    m = Q.shape[0]
+    best, iters = None, 0
+    sub_settings = {**settings, "polishing": True, "eps_abs": 1e-6, "eps_rel": 1e-6}
+    sub_settings.pop("rho", None)
+    for _ in range(rounds):
+        g = matvec(Q, w) - 1.0
+        keep = (w > 1e-9 * max(float(w.max()), 1e-300)) | (g < 0.0)
+        if not keep.any() or keep.sum() > 0.7 * m:
+            break  # nothing to restrict to, or no smaller problem than the one that stalled
+        idx = np.flatnonzero(keep)
+        Qs = Q[np.ix_(idx, idx)]
+        sub = {**sub_settings, "rho": admm_rho(Qs, float(np.min(np.diag(Qs))), RHO_FACTOR)}
+        solver = _osqp_workspace(Qs, sub)
+        solver.warm_start(x=w[idx])
+        _, x, info = _run(solver)
+        iters += int(info.iter)
+        if x is None or not np.all(np.isfinite(x)):
+            break
+        w = np.zeros(m)
+        w[idx] = np.maximum(x, 0.0)
+        w, res = _kkt(Q, w)
+        resid = max(res["natural_residual"], res["primal_residual"])
+        if best is None or resid < best[0]:
+            best = (resid, w, res)
+        if resid <= kkt_tol:
+            break
+    return None if best is None else (best[1], best[2], iters)
+
+
+def _fallback(Q, best, settings, enabled, m, status, passes, iters, kkt_tol):
     """The certified OSQP fallbacks of :func:`solve_lsvm_dual`, or the SolverError."""
+    if enabled and best is not None and settings["max_iter"] > 50:
+        ws = _working_set_restart(Q, best[1], settings, kkt_tol)
+        if ws is not None and max(ws[1]["natural_residual"], ws[1]["primal_residual"]) <= kkt_tol:
+            w, res, it = ws
+            res["iterations"] = it
+            return w, res, "solved", False, "working-set restart"
+        if ws is not None and max(ws[1]["natural_residual"], ws[1]["primal_residual"]) < best[0]:
+            best = (max(ws[1]["natural_residual"], ws[1]["primal_residual"]), ws[0], dict(ws[1]),
+                    best[3], best[4])
     if enabled and best is not None and best[0] <= FALLBACK_KKT_TOL:
         _, w, res, st, pol = best
         return w, dict(res), "solved", pol, "looser certificate"
