@@ -162,9 +162,9 @@ def learned_boundaries(seed: int) -> list:
     seen = {}
     orig = protocol._fit_boundary
 
-    def record(disc, settings, seed_, modes, pusher, pushed, x, d, *rest):
+    def record(disc, settings, seed_, modes, pusher, pushed, x, d, *rest, **kw):
         seen[(modes[0], modes[1])] = (np.array(x, float), np.array(d, float))
-        return orig(disc, settings, seed_, modes, pusher, pushed, x, d, *rest)
+        return orig(disc, settings, seed_, modes, pusher, pushed, x, d, *rest, **kw)
 
     protocol._fit_boundary = record
     try:
