@@ -327,3 +327,13 @@ def test_balanced_accuracy_not_below_libsvm_on_paper_data():
     lib_bacc = balanced_accuracy(dt, lib.predict(St).astype(int))
     assert ours.selection_.method == "validation"
     assert ours_bacc >= lib_bacc - 0.005, (ours_bacc, lib_bacc, ours.sigma_, ours.nu_)
+
+
+def test_a_refit_searches_the_grid_next_to_the_previous_choice():
+    """Issue 13: step 4's refit of a boundary searches the 3 x 3 grid points around step 2's sigma, nu."""
+    from planshift.boundary.svm.selection import NU_GRID, SIGMA_GRID
+    from planshift.learning.protocol import _near
+    assert _near(SIGMA_GRID, 0.5) == [0.35, 0.5, 0.7]
+    assert _near(SIGMA_GRID, 1.4) == [1.0, 1.4]  # an edge of the grid: its one neighbour
+    assert _near(NU_GRID, 1.0) == [1.0, 10.0]
+    assert _near(NU_GRID, 120.0) == [10.0, 100.0, 1000.0]  # nearest in log scale
