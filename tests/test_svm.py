@@ -275,6 +275,40 @@ def test_solver_not_reaching_tolerance_raises_with_osqp_status():
     assert "III.9" in str(info.value)
 
 
+def test_hard_dual_gets_a_certified_osqp_fallback_not_an_error():
+    """Issue 13: ADMM out of iterations on an ill-conditioned dual (nu = 1000, mode-j weight 20)
+    is no error when OSQP's restart (Ruiz scaling, fresh rho, warm start) certifies the answer."""
+    from planshift.boundary.svm.kernel import FeatureScaler, gaussian_kernel
+    from planshift.boundary.svm.qp import FALLBACK_KKT_TOL, solve_lsvm_dual
+    X, d = paper_like_boundary_data(300, seed=1, mode2_fraction=0.1)
+    S = FeatureScaler.fit(X, "isotropic").transform(X)
+    K, c = gaussian_kernel(S, S, 1.4), np.where(d > 0, 1.0, 20.0)
+    exact = solve_lsvm_dual(K, d, c, 1000.0, max_iter=100000)
+    with pytest.raises(SolverError) as info:  # the strict passes alone stall at 800 iterations
+        solve_lsvm_dual(K, d, c, 1000.0, max_iter=800, fallback=False)
+    assert info.value.status == "maximum iterations reached"
+    sol = solve_lsvm_dual(K, d, c, 1000.0, max_iter=800)
+    assert sol.status == "solved" and sol.fallback in ("working-set restart", "restart", "looser certificate")
+    assert sol.natural_residual <= FALLBACK_KKT_TOL and sol.primal_residual <= FALLBACK_KKT_TOL
+    F = lambda w: K @ (d * w) + d @ w  # noqa: E731  (III.12 with offset, on the training points)
+    assert np.array_equal(np.sign(F(sol.w)), np.sign(F(exact.w)))
+
+
+def test_real_hard_dual_is_certified_by_a_working_set_restart():
+    """Issue 13: the final dual of `planshift learn --seed 0 --permute 0 --noise 0.001` (202 points,
+    nu = 1000, 6 support vectors; tests/data/hard_dual_202.npz holds K, d, c, nu) stalls ADMM at
+    "solved inaccurate" after max_iter; OSQP on its support and KKT violators certifies it."""
+    from planshift.boundary.svm.qp import solve_lsvm_dual
+    with np.load(Path(__file__).parent / "data" / "hard_dual_202.npz") as z:
+        K, d, c, nu = z["K"], z["d"], z["c"], float(z["nu"])
+    with pytest.raises(SolverError) as info:
+        solve_lsvm_dual(K, d, c, nu, fallback=False)
+    assert info.value.status == "solved inaccurate"
+    sol = solve_lsvm_dual(K, d, c, nu)
+    assert sol.fallback == "working-set restart" and sol.is_optimal(1e-3)
+    assert int(np.sum(sol.w > 1e-9 * sol.w.max())) == 6
+
+
 # ----------------------------------------------------------------------- vs libsvm
 def test_balanced_accuracy_not_below_libsvm_on_paper_data():
     from sklearn import svm as sklearn_svm  # a declared test dependency: missing fails, never skips
@@ -293,3 +327,13 @@ def test_balanced_accuracy_not_below_libsvm_on_paper_data():
     lib_bacc = balanced_accuracy(dt, lib.predict(St).astype(int))
     assert ours.selection_.method == "validation"
     assert ours_bacc >= lib_bacc - 0.005, (ours_bacc, lib_bacc, ours.sigma_, ours.nu_)
+
+
+def test_a_refit_searches_the_grid_next_to_the_previous_choice():
+    """Issue 13: step 4's refit of a boundary searches the 3 x 3 grid points around step 2's sigma, nu."""
+    from planshift.boundary.svm.selection import NU_GRID, SIGMA_GRID
+    from planshift.learning.protocol import _near
+    assert _near(SIGMA_GRID, 0.5) == [0.35, 0.5, 0.7]
+    assert _near(SIGMA_GRID, 1.4) == [1.0, 1.4]  # an edge of the grid: its one neighbour
+    assert _near(NU_GRID, 1.0) == [1.0, 10.0]
+    assert _near(NU_GRID, 120.0) == [10.0, 100.0, 1000.0]  # nearest in log scale
