@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 
 from planshift.world.babble import babble
-from planshift.errors import InvalidInputError, PlanshiftError
+from planshift.errors import InvalidInputError, PlanshiftError, SolverError
 from planshift.learning.explore import Explorer
 from planshift.learning.frontier import FrontierExplorer, sweep_joints
 from planshift.learning.links import direct_links
@@ -180,6 +180,17 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
     timings["babble_s"] = time.perf_counter() - t0
     if not disc.groups_:
         raise PlanshiftError(_nothing_found(log, disc))
+    defect = hand_defect(disc)
+    if defect is not None:
+        # a model that cannot plan must still be a model: the learn finishes and every plan
+        # refuses with the reason (exploring with a wrong hand group crashed the explorer)
+        model = _refusing_model(scene, seed, settings, disc, defect)
+        timings["total_s"] = time.perf_counter() - t_start
+        model.timings = {k: round(v, 3) for k, v in timings.items()}
+        model.stats["steps"] = {"babble": n_babble, "explore2": 0, "explore3": 0, "frontier": 0}
+        if progress is not None:
+            progress("done", 1.0)
+        return model
 
     # 2. mappings, boundaries, curves
     t0 = time.perf_counter()
@@ -225,13 +236,45 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
 
     timings["total_s"] = time.perf_counter() - t_start
     model.timings = {k: round(v, 3) for k, v in timings.items()}
-    model.stats = {"mode_keeping": {"explore2": keep2, "explore3": keep3}, "frontier": frontier,
+    model.stats = {**({"defects": model.stats["defects"]} if "defects" in model.stats else {}),
+                   "mode_keeping": {"explore2": keep2, "explore3": keep3}, "frontier": frontier,
                    "steps": {"babble": n_babble, "explore2": budget.explore2_steps,
                              "explore3": budget.explore3_steps, "frontier": budget.frontier_steps},
                    "source": ("log" if from_log else "babble") + (" + exploration" if explore else " only")}
     if progress is not None:
         progress("done", 1.0)
     return model
+
+
+# The hand moves in the arm's plane: the planner's geometry (approach routes around the objects'
+# polygons, reach of the hand) is in two coordinates.
+HAND_DIM = 2
+
+
+def hand_defect(disc: ModeDiscovery) -> str | None:
+    """Why the discovered robot group Y1 cannot be the hand, or None when it can.
+
+    Y1 must have the planar hand's two coordinates; with any other number, the
+    discovery mis-identified the robot's variables (e.g. a noisy log without joint
+    angles), and nothing planned in the hand's space would make sense.
+    """
+    hand = disc.groups_[0]
+    if len(hand) == HAND_DIM:
+        return None
+    return (f"mode discovery found the robot's group Y1 as {len(hand)} observation variable(s) "
+            f"{hand}, not the hand's {HAND_DIM} coordinates, so nothing can be planned: "
+            "learn again with another seed or a larger budget")
+
+
+def _refusing_model(scene, seed, settings, disc: ModeDiscovery, reason: str) -> Model:
+    """The model of a learn whose structure cannot be planned with: every plan refuses with ``reason``."""
+    data = disc.all_data()
+    hand = disc.groups_[0]
+    ok = np.all(np.isfinite(data["theta"]), axis=1)
+    kin = Kinematics().fit(data["theta"][ok], data["y"][ok][:, hand])
+    return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps={}, boundaries={},
+                 reach=ReachDatabase(radius={g: settings.reach_radius for g in range(len(disc.groups_))}),
+                 stats={"defects": {"hand": reason}})
 
 
 def _check_log(log, scene: Scene) -> None:
@@ -307,6 +350,7 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
             todo.append((ctx[0], p, h, data["y"][sel][:, groups[p] + groups[h]], d,
                          (data["y_prev"][ups], data["y"][ups])))
     report(0.02)
+    failed = dict(prev.stats.get("defects", {}).get("boundaries", {})) if prev is not None else {}
     weight = [float(len(t[3])) for t in todo]
     total = sum(weight) or 1.0
     done = 0.0
@@ -317,12 +361,19 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
         def curves(f, *, _base=done, _w=w):
             report(0.02 + 0.98 * (_base + _w * (0.85 + 0.15 * f)) / total)
 
-        boundaries[(p, h)] = _fit_boundary(disc, settings, seed, modes, p, h, x, d, contacts, part, curves)
+        try:
+            boundaries[(p, h)] = _fit_boundary(disc, settings, seed, modes, p, h, x, d, contacts, part, curves)
+            failed.pop(f"{p}-{h}", None)
+        except SolverError as exc:
+            # a boundary whose SVM did not converge is not learned (an earlier fit of it is kept):
+            # the learn goes on, and a plan that needs it refuses with this reason
+            failed[f"{p}-{h}"] = str(exc)
         done += w
         report(0.02 + 0.98 * done / total)
     report(1.0)
     return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps, links=links,
-                 boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}))
+                 boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}),
+                 stats={"defects": {"boundaries": failed}} if failed else {})
 
 
 def _fit_boundary(disc, settings, seed, modes, pusher, pushed, x, d, contacts, part, curves) -> Boundary:

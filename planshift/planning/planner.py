@@ -144,6 +144,9 @@ def plan(model, *, observation, joints, target) -> Plan:
     y = finite_vector(observation, model.scene.n_observations, "observation")
     finite_vector(joints, model.scene.arm.n_joints, "joints")
     tgt = parse_target(target, len(y))
+    defect = model.stats.get("defects", {}).get("hand")
+    if defect:  # the learn finished with a robot group that is not the hand (learning/protocol.py)
+        raise UnreachableTargetError(defect, kind="unexplored")
     # step 1: the owning group and the target mode
     idx = sorted(tgt)
     owners = {model.group_of(i) for i in idx}
@@ -319,8 +322,10 @@ def _via_points(model, y, chain, g, goal):
         pusher, pushed = links[k]
         b = model.boundary_between(pusher, pushed)
         if b is None or b.contact_x is None or not len(b.contact_x) or model.map_between(pusher, pushed) is None:
-            raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}: "
-                                         "learn with a larger budget", kind="unexplored")
+            why = model.stats.get("defects", {}).get("boundaries", {}).get(f"{pusher}-{pushed}")
+            raise UnreachableTargetError(f"no boundary was learned between groups {pusher} and {pushed}"
+                                         + (f" (its SVM fit failed: {why})" if why else "")
+                                         + ": learn with a larger budget", kind="unexplored")
         want = np.sign(np.asarray(nxt_goal) - y[b.pushed_cols])
         s_label = g[k][0] if k < len(g) else "c0:0"
         try:
