@@ -41,6 +41,13 @@ def _hand_labels(scene, disc):
     return sorted(labels[i] for i in disc.groups_[0])
 
 
+def test_y1_is_what_theta_determines_under_noise():
+    scene, _, _, _, disc = _learn_start(theta_from=0)
+    assert _hand_labels(scene, disc) == ["hand.x", "hand.y"]
+    assert [[scene.observation_labels()[i] for i in g] for g in disc.groups_[1:]] == [["object1.q"]]
+    assert protocol.hand_defect(disc) is None
+
+
 def test_wrong_hand_group_learn_finishes_and_plans_refuse_with_the_reason():
     scene, _, _, _, disc = _learn_start(theta_from=2000)  # θ late: Y1 by the activity rule
     assert _hand_labels(scene, disc) != ["hand.x", "hand.y"]  # the mis-identification of main

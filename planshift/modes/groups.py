@@ -40,6 +40,16 @@ set of *groups* with a moving variable (:mod:`planshift.modes.labels`):
   between g* and it in the chain.  Dependence on a pushed group is judged
   within ±1 step, since a slow push may be dated a step apart for two objects;
   on Y1 exactly, against a lenient (3σ) test of "Y1 moved at all".
+* **with joint angles, Y1 is what θ determines** (paper III-A: Y1 is the part of
+  y that the kinematic map θ → Y1 explains).  When the records hold θ, a variable
+  belongs to Y1 exactly when a fit on the multilinear trigonometric basis of θ
+  (:class:`~planshift.mapping.kinematic.KinematicMap`, exact for revolute arms)
+  leaves residuals at the noise level — over all records, and over the records
+  where the variable moved (so that an object pushed only now and then, at rest
+  in most records, is not taken for a function of θ).  The activity rule above
+  is the fallback without θ: at σ = 0.003 it took an object coordinate into Y1
+  or left a hand coordinate out, and every later step then saw a hand group that
+  was not the hand (learns that crashed in 2 of 40 random scenes).
 * groups only grow; group ids never change once given, so the online answers
   stay valid.
 """
@@ -53,6 +63,28 @@ from planshift.modes.noise import chi2_threshold, step_threshold
 from planshift.modes.records import StepRecords
 
 MAX_GROUPS = 62  # mode keys are int64 bitmasks over group ids
+# θ explains a variable when its residual RMS is within this factor of its noise σ.  For a
+# variable that is a function of θ the RMS estimates σ itself (θ is exact proprioception);
+# with hundreds of records its relative sampling error is a few per cent, so 2σ is met
+# with certainty by the hand, while an object's residual where it moved is its
+# displacement, beyond the motion test's 3σ persistence by construction.
+EXPLAINED_FACTOR = 2.0
+# fewer records with θ than this many per basis feature: the fit cannot tell, use activity
+# (at 5 the leave-one-out residual of a function of θ is about σ / (1 − 1/5), within 2σ)
+MIN_RECORDS_PER_FEATURE = 5
+# moves a variable needs before "θ explains it" is believed (a function of θ moves in most
+# babbling steps; a χ² of 10 terms exceeds 4 times its mean with probability < 1e-9)
+MIN_JUDGED_MOVES = 10
+_TRIG_MAX_FEATURES = 729  # 3**6, as the kinematic map's trig basis
+
+
+def _trig_basis(theta: np.ndarray) -> np.ndarray:
+    """(N, 3ⁿ) the multilinear trigonometric basis {1, cos θ_k, sin θ_k}^⊗n of the kinematic map."""
+    phi = np.ones((len(theta), 1))
+    for k in range(theta.shape[1]):
+        b = np.stack([np.ones(len(theta)), np.cos(theta[:, k]), np.sin(theta[:, k])], axis=1)
+        phi = (phi[:, :, None] * b[:, None, :]).reshape(len(theta), -1)
+    return phi
 
 
 def binomial_interval(k: int, n: int, confidence: float) -> tuple[float, float]:
@@ -170,6 +202,46 @@ class GroupStructure:
             d = np.abs(R.Y.v[rows][:, vs] - R.Yp.v[rows][:, vs]) / np.maximum(self.noise[vs], 1e-300)
             M[rows, np.asarray(vs)[np.argmax(d, axis=1)]] = True
 
+    # ------------------------------------------------------------------ Y1 by kinematics
+    def theta_explained(self, vs: list[int]) -> np.ndarray | None:
+        """(len(vs),) 1.0 where θ determines the variable (Y1's definition, paper III-A), 0.0
+        where it does not, NaN where it looks explained but moved fewer than
+        ``MIN_JUDGED_MOVES`` times (undecided).
+
+        Fits y(vs) on the multilinear trigonometric basis of θ (exact for a revolute arm,
+        :mod:`planshift.mapping.kinematic`) over every record with θ and compares each
+        variable's leave-one-out residual RMS — over all those records and over the ones in
+        which it moved — with ``EXPLAINED_FACTOR`` times its σ (at least the floor).
+        Leave-one-out, because with a few hundred records the fit bends to an object's one
+        or two moves; left out, such a move is predicted from the records where the object
+        rests, and its residual is the displacement.  Returns None when the records cannot
+        decide: no θ, more than ``_TRIG_MAX_FEATURES`` basis features, or fewer than
+        ``MIN_RECORDS_PER_FEATURE`` records with θ per feature.
+        """
+        R = self.records
+        if R.TH is None or not vs:
+            return None
+        th = R.TH.v
+        ok = np.all(np.isfinite(th), axis=1)
+        n_feat = 3 ** th.shape[1]
+        if n_feat > _TRIG_MAX_FEATURES or np.count_nonzero(ok) < MIN_RECORDS_PER_FEATURE * n_feat:
+            return None
+        vs = list(vs)
+        Y = R.Y.v[ok][:, vs]
+        U, sv, _ = np.linalg.svd(_trig_basis(th[ok]), full_matrices=False)
+        f = sv**2 / (sv**2 + 1e-10 * sv[0] ** 2)  # a ridge only against round-off
+        lev = np.clip((U**2) @ f, 0.0, 0.99)
+        loo = (Y - U @ (f[:, None] * (U.T @ Y))) / (1.0 - lev)[:, None]
+        lim = EXPLAINED_FACTOR * np.maximum(self.noise[vs], self.floor)
+        moved = R.M.v[ok][:, vs]
+        out = np.sqrt(np.mean(loo**2, axis=0)) <= lim
+        for k in range(len(vs)):
+            if moved[:, k].any():
+                out[k] &= float(np.sqrt(np.mean(loo[moved[:, k], k] ** 2))) <= lim[k]
+        # "explained" needs moves to be judged on: a push's first moves have hardly displaced
+        # the object (scene 14 at σ = 0.003: one move, residual 1.9σ); such a variable waits
+        return np.where(out & (moved.sum(axis=0) < MIN_JUDGED_MOVES), np.nan, out)
+
     # ------------------------------------------------------------------ growth
     def new_group(self, vars_: list[int], pusher: int) -> None:
         """Open a group pushed by ``pusher`` (−1: Y1)."""
@@ -218,6 +290,13 @@ class GroupStructure:
         if not cand:
             return False
         cand.sort(key=lambda j: (-n_conf[j], j))
+        by_theta = self.theta_explained(cand)
+        if by_theta is not None:  # Y1 = what θ determines (see the module docstring)
+            y1 = [j for j, e in zip(cand, by_theta) if e == 1.0]
+            if not y1:
+                return False  # no variable is the arm's yet: wait for more records
+            self.new_group(y1, -1)
+            return True
         C, M = self.records.C.v, self.records.M.v
         y1 = [cand[0]]
         for j in cand[1:]:
@@ -262,6 +341,14 @@ class GroupStructure:
         nj = int(np.count_nonzero(Ej))
         if nj == 0:
             return False
+        by_theta = self.theta_explained([j])
+        robot = None if by_theta is None else by_theta[0]  # None: judge by activity
+        if robot is not None and np.isnan(robot):
+            return False  # looks like the robot's, on too few moves: wait
+        robot = None if robot is None else bool(robot)
+        if robot:
+            self.join(j, 0)  # θ determines it: a coordinate of the robot (III-A)
+            return True
         G = self.group_masks()
         D = []
         a1 = int(np.count_nonzero(Ej & ~self.support(self.groups[0])))
@@ -274,8 +361,9 @@ class GroupStructure:
             if self.rarely(int(np.count_nonzero(Ej & ~sup)), nj):
                 D.append(g)
         if not D:
-            # moves by itself: part of the robot (paper II), once it did so a few times
-            if a1 >= 3:  # (a1 > tol·n + 1 here, so a1 >= 2 already)
+            # moves by itself: part of the robot (paper II), once it did so a few times —
+            # unless θ says it is not the robot's (then the evidence is noise: wait)
+            if robot is None and a1 >= 3:  # (a1 > tol·n + 1 here, so a1 >= 2 already)
                 self.join(j, 0)
                 return True
             return False
@@ -302,13 +390,13 @@ class GroupStructure:
         # one is pushed back alone, so "one body" among objects needs much stronger
         # evidence (99.9 %) than a push does; a scene's objects are 1-D anyway.
         lo_r, hi_r = binomial_interval(a_gj, ng, self.confidence)
-        if gs == 0:
+        if gs == 0 and robot is None:
             if hi_r < self.push_fraction:
                 self.join(j, gs)
                 return True
             if lo_r < self.push_fraction:
                 return False  # not clear yet: j stays pending
-        else:
+        elif gs != 0:  # (gs = 0 with θ saying "not the robot's": pushed by Y1, no wait)
             if binomial_interval(a_gj, ng, 0.999)[1] < self.dependence_tol:
                 self.join(j, gs)
                 return True
