@@ -65,12 +65,24 @@ def test_wrong_hand_group_learn_finishes_and_plans_refuse_with_the_reason():
         assert exc.value.reason == reason and exc.value.kind == "unexplored"
 
 
+class _CappedSVM(protocol.BoundarySVM):
+    """The real SVM and OSQP, with 20 ADMM iterations on B_12's dual (and so no fallback, which
+    needs more than 50): OSQP's certified fallback (issue 13) now solves that 808-point dual, so the test
+    sets a limit it cannot meet to reach the path a dual that does not converge takes."""
+
+    def fit(self, X, y, **kw):
+        if 700 < len(X) < 1000:  # B_12's 808 points; B_01's 1797 are left to converge
+            self.max_iter = 20
+        return super().fit(X, y, **kw)
+
+
 @pytest.mark.slow
-def test_boundary_svm_that_does_not_converge_is_skipped_with_its_reason():
+def test_boundary_svm_that_does_not_converge_is_skipped_with_its_reason(monkeypatch):
     # Y1 formed without θ (hand.y alone), the sweep of step 1, then step 2's fit: the SVM of
     # the "boundary" hand.y | hand.x (808 points) stops at OSQP's iteration limit
     scene, world, rng, _, disc = _learn_start(theta_from=500)
     sweep_joints(world, disc, rng)
+    monkeypatch.setattr(protocol, "BoundarySVM", _CappedSVM)
     model = protocol._fit(scene, SCENE, Settings(), disc, None)
     failed = model.stats["defects"]["boundaries"]
     assert set(failed) == {"1-2"} and "OSQP" in failed["1-2"]

@@ -214,7 +214,7 @@ def test_full_disk_is_reported_by_readyz_requests_and_the_job(tmp_path):
         data = mnt / "data"
         with LiveServer(data) as srv, srv.client() as c:
             started = c.post("/v1/models", json={"scene": "paper", "seed": 0}).json()
-            deadline = time.monotonic() + 300
+            deadline = time.monotonic() + 900  # a default learn; slow on a loaded 2-core machine
             while c.get(f"/v1/jobs/{started['job_id']}").json()["state"] == "queued":
                 assert time.monotonic() < deadline
                 time.sleep(0.2)

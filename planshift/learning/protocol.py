@@ -47,8 +47,9 @@ LEARN_MAX_POINTS = 1000
 # What each phase costs, measured on the paper scene with the default budget (learn seeds 0-2,
 # 2 cores): babbling and exploration per step, each fit as a whole (the SVMs are capped at
 # LEARN_MAX_POINTS points, so a fit hardly grows with the data).  progress() spreads its
-# fraction by these, so that it moves evenly in time rather than in phases.
-_COST_S = {"babble_step": 2.5e-4, "explore_step": 2.0e-3, "fit1": 4.0, "fit2": 7.0, "reach": 0.5}
+# fraction by these, so that it moves evenly in time rather than in phases.  fit2 was 7.0 until
+# refits searched only the grid next to the previous choice (issue 13: fit 2 took 195 -> 111 s).
+_COST_S = {"babble_step": 2.5e-4, "explore_step": 2.0e-3, "fit1": 4.0, "fit2": 4.0, "reach": 0.5}
 
 
 class _Progress:

@@ -137,7 +137,7 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
     validation_fraction : float in (0, 1), for ``cv_folds`` = 1
     max_points, bias_scale, solver_options, near_fraction : as for the final fit
     rng : numpy Generator
-    progress : callable(fraction) or None; told after each sigma, where the final fit (one more
+    progress : callable(fraction) or None; told after each fold of each sigma, where the final fit (one more
         "sigma") is the rest
 
     Returns
@@ -195,6 +195,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                 for j, fit in enumerate(fits):
                     oof[j, va] = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
                     n_sup[j] += len(fit.support)
+                if progress is not None:  # per fold too: a refit searches only 3 sigmas (issue 13)
+                    progress((i_s + (f + 1) / max(k, 1)) / (len(sigmas) + 1))
         except SolverError as exc:
             # One bad grid point must not sink the search; it is recorded.
             last_error = exc
