@@ -119,14 +119,13 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         path = sa.make_url(url).database
         engine = sa.create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", poolclass=sa.pool.NullPool)
     else:
-        # A pool of open connections.  With a new connection per transaction (NullPool), every
-        # request paid its opening and PRAGMAs (~1.5 ms, three times per plan) and, worse, closing
-        # the *last* connection to a WAL database checkpoints the WAL into the database and deletes
-        # it, with fsyncs (~5 ms per close), and the next write re-creates it.  Kept open, the WAL
-        # is checkpointed as it grows, as SQLite intends.  Only this process uses them (learning
-        # workers are spawned, not forked; the queue form needs PostgreSQL); Store.close disposes.
+        # A new connection per transaction (NullPool).  A pool of open connections was measured
+        # faster (issue 13: ~8 ms less CPU per plan, no WAL checkpoint and re-creation per close),
+        # but with the connections kept open a full disk stayed full for SQLite: the job could not
+        # even be marked failed (tests/test_service_defects.py, full disk), so it stayed "running".
+        # Closing the last connection checkpoints and deletes the WAL, which frees that space.
         engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
-                                  poolclass=sa.pool.QueuePool, pool_size=4, max_overflow=12)
+                                  poolclass=sa.pool.NullPool)
 
     @event.listens_for(engine, "connect")
     def _connect(dbapi_conn: sqlite3.Connection, _record: Any) -> None:

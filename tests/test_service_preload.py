@@ -4,8 +4,7 @@
 * embedded form: a learn job's artifact is loaded before the job is marked succeeded;
 * queue form (real PostgreSQL + redis; the model stored as a worker stores it): the job poll that
   sees the job succeeded loads it, and a replica nobody polls loads it by itself;
-* SQLite: the WAL is kept between transactions (closing the last connection checkpointed and
-  deleted it on every request), plan rows commit with synchronous=NORMAL and every other write FULL.
+* SQLite: plan rows commit with synchronous=NORMAL and every other write FULL.
 
 Each assertion reads the Core's model cache: that the load has happened, not how long it took (speed
 is measured in bench/service_load.py).
@@ -103,13 +102,11 @@ def test_queue_form_replicas_load_a_model_a_worker_stored(postgres, redis_server
         other.close()
 
 
-def test_sqlite_keeps_its_wal_and_commits_plan_rows_without_waiting_for_the_disk(tmp_path):
+def test_sqlite_commits_plan_rows_without_waiting_for_the_disk(tmp_path):
     s = st.Store(tmp_path / "d").open()
     try:
-        wal = tmp_path / "d" / "planshift.sqlite3-wal"
         row, _ = _stored_model(s, b"not a model, only bytes")
         s.create_plan(model_id=row.id, request={"target": {}}, plan={"feasible": True})
-        assert wal.exists()  # the last transaction's close did not checkpoint and delete it
         with s._tx(redoable=True) as c:
             assert c.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
         with s._tx() as c:

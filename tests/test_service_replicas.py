@@ -99,7 +99,13 @@ def test_two_replicas_and_a_worker(cluster, tmp_path):
         for c in (ca, cb):
             assert c.get(f"/v1/models/{first['model_id']}").json()["state"] == "ready"
         # the work horse (a forked child) counted the job; the worker's own endpoint aggregates it
-        text = httpx.get(f"http://127.0.0.1:{worker.env['PLANSHIFT_METRICS_PORT']}/metrics").text
+        # (it counts just after committing the job's success, so the count may lag the state a little)
+        counted_by = time.monotonic() + 30
+        while True:
+            text = httpx.get(f"http://127.0.0.1:{worker.env['PLANSHIFT_METRICS_PORT']}/metrics").text
+            if 'planshift_learn_jobs_total{outcome="succeeded"} 1.0' in text or time.monotonic() > counted_by:
+                break
+            time.sleep(0.2)
         assert 'planshift_learn_jobs_total{outcome="succeeded"} 1.0' in text
         assert 'planshift_learn_job_duration_seconds_count 1.0' in text
 
