@@ -41,14 +41,16 @@ servers:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql redis-server >/dev/null; }
 
 # -n 2: the suite on two cores (pytest-xdist), a file per worker at a time (--dist loadfile keeps a
-# module's fixtures, such as a learned model, in one process); each worker starts its own servers
+# module's fixtures, such as a learned model, in one process); each worker starts its own servers.
+# --no-loadscope-reorder: files go out in the collection order, longest first (tests/conftest.py
+# LONGEST_FIRST), not by their number of tests, which left a 2-minute one-test file for the end
 TEST_JOBS ?= 2
 
 test: $(STAMP) browser servers
-	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
 
 test-fast: $(STAMP) browser servers
-	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not slow"
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python bench/sim_throughput.py

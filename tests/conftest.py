@@ -72,15 +72,80 @@ def push_hand_along(world, scene, obs, direction, length, step=0.01):
 PAPER_LEARN_SEED = 0
 
 
+def _once_per_run(tmp_path_factory, worker_id, name, make, load):
+    """``make(dir)`` in the first worker that asks (holding a lock), ``load(dir)`` in the others.
+
+    ``dir`` is a directory of the run's common temporary directory (shared by pytest-xdist's
+    workers); ``make`` must write ``dir/done`` last, so a worker that died half-way is not trusted.
+    """
+    import fcntl
+
+    if worker_id == "master":  # not under xdist: nothing to share
+        return make(tmp_path_factory.mktemp(name))
+    shared = tmp_path_factory.getbasetemp().parent / name
+    shared.mkdir(exist_ok=True)
+    with open(shared.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (shared / "done").exists():
+            return make(shared)
+    return load(shared)
+
+
 @pytest.fixture(scope="session")
-def paper_model():
+def _paper_learned(tmp_path_factory, worker_id):
+    """(model, progress events) of the session's one paper learn, learned once per run: the first
+    worker learns and saves the model and the progress it reported, the others load them."""
+    from planshift.learning.model import Model
+    from planshift.learning.protocol import learn
+
+    def make(d):
+        events = []
+        model = learn("paper", seed=PAPER_LEARN_SEED, progress=lambda stage, f: events.append([stage, f]))
+        model.save(d / "model.npz")
+        (d / "progress.json").write_text(json.dumps(events))
+        (d / "done").write_text("")
+        return model, events
+
+    return _once_per_run(tmp_path_factory, worker_id, f"paper-seed{PAPER_LEARN_SEED}", make,
+                         lambda d: (Model.load(d / "model.npz"), json.loads((d / "progress.json").read_text())))
+
+
+@pytest.fixture(scope="session")
+def service_data_with_model(tmp_path_factory, worker_id):
+    """``copy(dest) -> model_id``: fills ``dest`` with a stopped service's data directory holding a
+    ready paper/seed-0 model, learned through a real server once per run (service.testing)."""
+    import shutil
+
+    from service.testing import learned_data_dir
+
+    def make(d):
+        model_id = learned_data_dir(d / "data")
+        (d / "model_id").write_text(model_id)
+        (d / "done").write_text("")
+        return d
+
+    shared = _once_per_run(tmp_path_factory, worker_id, "service-paper-seed0", make, lambda d: d)
+
+    def copy(dest):
+        shutil.copytree(shared / "data", dest)
+        return (shared / "model_id").read_text()
+
+    return copy
+
+
+@pytest.fixture(scope="session")
+def paper_model(_paper_learned):
     """The paper-scene model of the default protocol, learn seed :data:`PAPER_LEARN_SEED`.
 
     Shared: a test that wants to change it must change a copy (``Model.from_bytes(m.to_bytes())``).
     """
-    from planshift.learning.protocol import learn
+    return _paper_learned[0]
 
-    return learn("paper", seed=PAPER_LEARN_SEED)
+
+@pytest.fixture(scope="session")
+def paper_progress(_paper_learned):
+    """The (stage, fraction) pairs that :func:`paper_model`'s learn reported, in order."""
+    return [tuple(e) for e in _paper_learned[1]]
 
 
 @pytest.fixture(scope="session")
@@ -121,3 +186,23 @@ def with_header(data: bytes, header: dict) -> bytes:
         for item in src.infolist():
             dst.writestr(item, buf.getvalue() if item.filename == "__meta__.npy" else src.read(item.filename))
     return out.getvalue()
+
+
+# ----------------------------------------------------------------------------- the order of the run
+# The longest modules first (wall times of a two-worker run, 2026-12-20), so that with
+# `make test`'s `-n 2 --dist loadfile --no-loadscope-reorder` no long module is left for the end
+# while the other worker idles.  The paper model's users are spread out: the first of them learns
+# it (tests/conftest.py `_paper_learned`) while the other worker runs a module that does not need
+# it.  Modules not listed keep their order, after these.  Only the order changes, never the set.
+LONGEST_FIRST = [
+    "test_tasks.py", "test_service_e2e.py", "test_family.py", "test_service_replicas.py",
+    "test_learn_plan.py", "test_service_defects.py", "test_cli_newcomer.py", "test_generalisation_bench.py",
+    "test_modes.py", "test_client.py", "test_service_schemathesis.py", "test_learn_defects.py",
+    "test_service_api.py", "test_failure_paths.py", "test_babble.py", "test_svm.py", "test_replay.py",
+    "test_service_quiet_polls.py", "test_mapping.py", "test_figures.py",
+]
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a module's own order holds

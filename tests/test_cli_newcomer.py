@@ -13,8 +13,6 @@ import sys
 import numpy as np
 import pytest
 
-SMALL = {"babble_steps": 1500, "explore2_steps": 100, "explore3_steps": 100}
-
 
 def cli(*args, cwd=None, timeout=300):
     return subprocess.run([sys.executable, "-m", "planshift", *map(str, args)], capture_output=True, text=True,
@@ -213,11 +211,10 @@ def test_progress_is_on_stderr_and_quiet_silences_it(tmp_path):
     assert quiet.returncode == 0 and quiet.stderr == ""
 
 
-def test_progress_fractions_move_monotonically_inside_the_fits():
-    from planshift.learning.protocol import learn
-
-    seen = []
-    learn("paper", seed=0, budget=SMALL, progress=lambda stage, f: seen.append((stage, f)))
+def test_progress_fractions_move_monotonically_inside_the_fits(paper_progress):
+    """What the session's default-budget paper learn reported (tests/conftest.py: one learn per run)."""
+    seen = paper_progress
+    assert seen, "the learn reported no progress"
     fr = [f for _, f in seen]
     assert fr[0] == 0.0 and fr[-1] == 1.0 and all(b >= a for a, b in zip(fr, fr[1:]))
     # the second fit is the longest phase: its fraction moves inside it, not only at its ends

@@ -164,7 +164,10 @@ def test_client_end_to_end(server):
 
     events = []
     with pc.Client(server.url, api_key=API_KEY, timeout=60) as c:
-        model = c.models.learn(scene="paper", seed=0, on_progress=events.append, poll_interval=0.25, timeout=600)
+        # the smallest budget: the hand target below needs no push (tests/test_service_e2e.py runs Tasks 2, 3)
+        small = {"babble_steps": 300, "explore2_steps": 0, "explore3_steps": 0}
+        model = c.models.learn(scene="paper", seed=0, budget=small, on_progress=events.append, poll_interval=0.25,
+                               timeout=600)
         assert model.state == "ready" and model.groups and model.groups[0] == [0, 1]
         assert model.n_observations == 4 and len(model.checksum) == 64
         assert events and events[-1].state == "succeeded"

@@ -11,7 +11,6 @@ import sys
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 import planshift
 from planshift.errors import InvalidInputError
@@ -20,6 +19,7 @@ from planshift.world.family import MIN_TRAVEL, NOISE_LEVELS, POSTURE_CLEARANCE, 
 from planshift.world.oracle import forward
 from planshift.world.scene import Box, parse_scene
 from planshift.world.simulator import World
+from truth import TrueReach
 
 FAST_SEEDS = list(range(9))   # every (joints, objects) pair once
 MANY_SEEDS = list(range(40))  # every scene bench/generalisation.py runs by default
@@ -37,39 +37,6 @@ def _surface_distance(scene, k, hand, q):
         ex, ey = abs(dx) - o.shape.width / 2, abs(dy) - o.shape.height / 2
         return math.hypot(max(ex, 0), max(ey, 0)) + min(max(ex, ey), 0)
     return math.hypot(dx, dy) - o.shape.radius
-
-
-class _TrueReach:
-    """Can the true arm put its hand centre at these points?  Damped least squares within the joint
-    limits (as planshift.world.oracle.inverse, batched), from the nearest of many sampled hands."""
-
-    def __init__(self, scene, seed=0):
-        self.lo, self.hi = np.array(scene.arm.joint_limits).T
-        self.links = np.array(scene.arm.links)
-        self.base = np.array(scene.arm.base)
-        self.scene = scene
-        self.thetas = np.random.default_rng(seed).uniform(self.lo, self.hi, size=(40_000, len(self.lo)))
-        self.tree = cKDTree(forward(scene, self.thetas))
-
-    def residual(self, points) -> float:
-        """The least residual over the points (0: one of them is reached)."""
-        p = np.asarray(points, float).reshape(-1, 2)
-        near = self.tree.query(p, k=3)[1]
-        goal = np.repeat(p, 3, axis=0)
-        th = self.thetas[near.ravel()].copy()
-        for _ in range(300):
-            cum = np.cumsum(th, axis=1)
-            err = goal - forward(self.scene, th)
-            sx, cx = self.links * np.sin(cum), self.links * np.cos(cum)
-            j = np.stack([-np.cumsum(sx[:, ::-1], axis=1)[:, ::-1], np.cumsum(cx[:, ::-1], axis=1)[:, ::-1]], axis=1)
-            jjt = j @ np.transpose(j, (0, 2, 1)) + 1e-4 * np.eye(2)
-            step = np.einsum("nij,nj->ni", np.transpose(j, (0, 2, 1)), np.linalg.solve(jjt, err[:, :, None])[:, :, 0])
-            new = np.clip(th + step, self.lo, self.hi)
-            done = np.max(np.abs(new - th)) < 1e-12  # converged, or held by the limits: nothing changes after
-            th = new
-            if done:
-                break
-        return float(np.min(np.linalg.norm(goal - forward(self.scene, th), axis=1)))
 
 
 def _contacts(scene, k, q, lower_face_only=False, n=25):
@@ -128,7 +95,7 @@ def _check_scene(scene):
     # babbling starts from a posture on the first object's lower side (so it pushes it up the rail)
     lo0 = _ends(scene.objects[0])[0]
     assert any(forward(scene, np.array(p))[0] < lo0 for p in scene.arm.initial_postures)
-    reach = _TrueReach(scene)
+    reach = TrueReach(scene)
     # the hand touches the first object's lower face wherever it starts, and MIN_TRAVEL further on
     for corner in initial_corners(scene):
         for q in (corner[0], corner[0] + MIN_TRAVEL - 0.01):

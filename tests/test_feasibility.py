@@ -10,6 +10,7 @@ from planshift.world.oracle import forward, inverse
 from planshift.world.scene import PAPER_SCENE, parse_scene
 from planshift.world.simulator import World
 from planshift.world.workspace import Workspace
+from truth import TrueReach
 
 # The paper scene by hand: base (0, 0.5), links 0.8 + 0.65, elbow at most −0.1, so the hand
 # centre reaches at most RHO from the base.  The box (0.4 x 0.3) is pushed up the rail from its
@@ -98,13 +99,10 @@ def test_workspace_of_longer_arms_agrees_with_the_true_kinematics(links, limits)
     hands = forward(scene, rng.uniform(lo, hi, size=(5000, len(links))))
     assert ws.contains(hands).mean() > 0.998  # a miss is a boundary cell
     # the ground truth of a point: the true IK started from the nearest of many sampled hands
-    thetas = rng.uniform(lo, hi, size=(100_000, len(links)))
-    samples = forward(scene, thetas)
+    truth = TrueReach(scene, seed=1, samples=100_000)
     pts = ws.base + rng.uniform(-ws.reach, ws.reach, size=(150, 2))
     inside = ws.contains(pts)
-    for p, c in zip(pts, inside):
-        near = np.argsort(np.linalg.norm(samples - p, axis=1))[:3]
-        res = min(inverse(scene, p, thetas[i], iters=300)[1] for i in near)
+    for p, c, res in zip(pts, inside, truth.residuals(pts)):
         if not c:
             assert res > 1e-6, f"{p} is reachable but the workspace says not"
         elif res > 1e-4:  # only a point on the boundary may be misjudged

@@ -153,7 +153,7 @@ def _cli(*args):
 def test_cli_learn_inspect_plan_run(tmp_path):
     out = tmp_path / "m.npz"
     r = _cli("learn", "--scene", "paper", "--seed", "0", "--out", str(out), "--budget",
-             '{"babble_steps": 1500, "explore2_steps": 100, "explore3_steps": 100}')
+             '{"babble_steps": 300, "explore2_steps": 0, "explore3_steps": 0}')  # the smallest: a hand target
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)
     assert s["groups"][0] == [0, 1] and "timings" in s and "total_s" in s["timings"]

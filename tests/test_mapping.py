@@ -121,6 +121,18 @@ def test_push_map_is_robust_to_partial_contacts_and_learns_local_geometry():
     assert pm.support([0.0, -0.1, 0.7]) > pm.support([5.0, 5.0, 5.0])
 
 
+def test_a_push_map_fitted_on_strided_views_reloads_bit_for_bit():
+    """The learner fits on column slices of its data; a model file stores contiguous copies and refits
+    on load.  Both must give the same bits, or a saved model is not the model that was learned."""
+    rng = np.random.default_rng(3)
+    data = rng.normal(0.0, 0.02, (400, 7))   # [x (3) | du (2) | dv (1) | unused]: slices are strided views
+    data[:, 5] = data[:, 3] + 1e-3 * rng.standard_normal(400)
+    pm = PushMap().fit(data[:, :3], data[:, 3:5], data[:, 5:6])
+    back = PushMap.from_arrays(pm.to_arrays())
+    for name, a in pm.to_arrays().items():
+        assert a.tobytes() == back.to_arrays()[name].tobytes(), name
+
+
 def test_motion_mappings_chain_down_to_joint_angles():
     """III.11 down a synthetic chain hand → object 1 → object 2, then to Δθ of a 2-link arm."""
     from test_modes import chain_stream

@@ -116,13 +116,13 @@ def test_replay_page_steps_and_draws_the_rollout(model, browser, tmp_path):
 
 
 @pytest.mark.slow
-def test_the_service_serves_the_replay_as_html(browser, tmp_path):
+def test_the_service_serves_the_replay_as_html(browser, tmp_path, service_data_with_model):
     import httpx
 
-    from service.testing import LiveServer, learned_data_dir
+    from service.testing import LiveServer
 
     data = tmp_path / "data"
-    model_id = learned_data_dir(data)
+    model_id = service_data_with_model(data)
     with LiveServer(data) as srv:
         body = {"target": {"2": 0.5}, "seed": 0}
         as_json = httpx.post(f"{srv.url}/v1/models/{model_id}/rollouts", json=body, timeout=300)

@@ -53,6 +53,13 @@ def problem(r: httpx.Response, status: int, slug: str | None = None) -> dict:
     return body
 
 
+# The queue form learns on the smallest budget: what it adds is the worker, the queue and the shared
+# store, not the planner.  Tasks 2 and 3 run on the embedded form's default-budget model only (they
+# need the disc pushed during learning), the library's shared model of tests/test_tasks.py.
+QUEUE_BUDGET = {"babble_steps": 300, "explore2_steps": 0, "explore3_steps": 0}
+EMBEDDED_ONLY = pytest.mark.parametrize("learned", ["embedded"], indirect=True)
+
+
 @pytest.fixture(scope="module", params=["embedded", "queue"])
 def learned(request, tmp_path_factory):
     """A server that has learned one model through the API, and what that took."""
@@ -68,7 +75,10 @@ def learned(request, tmp_path_factory):
     srv = LiveServer(data, env=env).start()
     t0 = time.perf_counter()
     with srv.client() as c:
-        r = c.post("/v1/models", json={"scene": "paper", "seed": 0})
+        body = {"scene": "paper", "seed": 0}
+        if request.param == "queue":
+            body["budget"] = QUEUE_BUDGET
+        r = c.post("/v1/models", json=body)
         assert r.status_code == 202, r.text
         started = r.json()
         assert r.headers["location"] == f"/v1/jobs/{started['job_id']}"
@@ -165,6 +175,7 @@ def test_plan_then_step_loop_reaches_the_target(learned, http):
 TASK_MODES = {"Task 2": (TASK2, [[0], [0, 1]]), "Task 3": (TASK3, [[0], [0, 1], [0, 1, 2]])}
 
 
+@EMBEDDED_ONLY
 @pytest.mark.parametrize("name", list(TASK_MODES))
 def test_tasks_through_the_box_plan_and_succeed_in_the_service(learned, http, name):
     """Tasks 2 and 3 on the model the service learned (paper, seed 0 — the library's shared model of
@@ -188,6 +199,7 @@ def test_tasks_through_the_box_plan_and_succeed_in_the_service(learned, http, na
     assert again == roll  # deterministic for a seed
 
 
+@EMBEDDED_ONLY
 def test_task3_step_loop_pushes_the_disc_with_the_box(learned, http):
     """Task 3 closed through POST /v1/plans/{id}/step with the client's own DART world."""
     _, info = learned

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from service.testing import LiveServer, learned_data_dir
+from service.testing import LiveServer
 
 pytestmark = pytest.mark.slow
 
@@ -71,7 +71,7 @@ parameters = {{ model_id = "{model_id}" }}
 """
 
 
-def test_schemathesis_finds_no_failure(tmp_path):
+def test_schemathesis_finds_no_failure(tmp_path, service_data_with_model):
     env = {
         "PLANSHIFT_API_KEY": API_KEY,
         "PLANSHIFT_MAX_CONCURRENT_JOBS": "1",
@@ -81,7 +81,7 @@ def test_schemathesis_finds_no_failure(tmp_path):
         "PLANSHIFT_MAX_ROLLOUT_STEPS": "60",
         "PLANSHIFT_LOG_LEVEL": "WARNING",
     }
-    model_id = learned_data_dir(tmp_path / "data")  # a copy of one learned earlier in this run, or learned now
+    model_id = service_data_with_model(tmp_path / "data")  # a copy of the one learned once per run
     with LiveServer(tmp_path / "data", env=env) as srv:
         config = tmp_path / "schemathesis.toml"
         config.write_text(CONFIG.format(key=API_KEY, examples=15, model_id=model_id))

@@ -103,7 +103,10 @@ class PushMap:
         if X.shape[1] != du.shape[1] + dv.shape[1]:
             raise InvalidInputError("x must be [y(pusher); y(pushed)]")
         self.d_i_, self.d_j_ = du.shape[1], dv.shape[1]
+        # everything below is computed from the contiguous copies a model file stores, so that a
+        # loaded map refits bit for bit (BLAS sums a strided view of the caller's arrays in another order)
         self.X_, self.du_, self.dv_ = X.copy(), du.copy(), dv.copy()
+        X, du, dv = self.X_, self.du_, self.dv_
         self.x_mean_ = X.mean(0)
         sd = X.std(0)
         self.x_scale_ = np.where(sd > 1e-12, sd, 1.0)
