@@ -349,3 +349,26 @@ def test_paper_scene_object2_found_online_in_a_later_phase(paper):
     assert md.groups_[2] == [labs.index("object2.q")]
     assert md.chain_ == [(0, 1), (1, 2)]
     assert md.modes_[: len(modes_before)] == modes_before
+
+
+def test_statistics_without_scipy_stats_are_scipy_stats_bit_for_bit():
+    """The mode statistics call scipy.special directly (importing scipy.stats costs each learning
+    process ~1.5 s of CPU); they must be exactly what scipy.stats computes."""
+    from scipy import stats
+
+    from planshift.modes.groups import binomial_interval
+    from planshift.modes.noise import chi2_threshold, levene_median_pvalue
+
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        n = int(rng.integers(1, 2000))
+        k = int(rng.integers(0, n + 1))
+        lo, hi = binomial_interval(k, n, 0.99)
+        a = (1.0 - 0.99) / 2.0
+        assert lo == (0.0 if k == 0 else stats.beta.ppf(a, k, n - k + 1))
+        assert hi == (1.0 if k == n else stats.beta.ppf(1.0 - a, k + 1, n - k))
+        samples = [rng.normal(0.0, rng.uniform(0.5, 2.0), int(rng.integers(3, 300))) for _ in range(int(rng.integers(2, 5)))]
+        assert levene_median_pvalue(samples) == stats.levene(*samples, center="median").pvalue
+    for factor in (2.0, 3.0, 4.5):
+        for d in (1, 2, 3):
+            assert chi2_threshold(factor, d) == stats.chi2.isf(2.0 * stats.norm.sf(factor), d)

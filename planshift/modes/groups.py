@@ -90,11 +90,13 @@ def binomial_interval(k: int, n: int, confidence: float) -> tuple[float, float]:
     """Two-sided Clopper–Pearson interval of a rate from k successes in n trials."""
     if n <= 0:
         return 0.0, 1.0
-    from scipy import stats  # here, not at import: scipy.stats costs ~1 s, and loading a model needs none of it
+    # the beta quantiles through scipy.special (the very function scipy.stats.beta.ppf calls, bit for
+    # bit): importing scipy.stats costs every learning process ~1.5 s of CPU
+    from scipy.special import betaincinv
 
     a = (1.0 - confidence) / 2.0
-    lo = 0.0 if k <= 0 else float(stats.beta.ppf(a, k, n - k + 1))
-    hi = 1.0 if k >= n else float(stats.beta.ppf(1.0 - a, k + 1, n - k))
+    lo = 0.0 if k <= 0 else float(betaincinv(k, n - k + 1, a))
+    hi = 1.0 if k >= n else float(betaincinv(k + 1, n - k, 1.0 - a))
     return lo, hi
 
 

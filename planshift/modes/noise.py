@@ -103,10 +103,8 @@ def robust_noise_scale(y_still, *, pool: bool = True, pool_pvalue: float = 1e-3)
         kept.append(rj)
     live = [j for j in range(y.shape[1]) if kept[j] is not None and scale[j] > 0]
     if pool and len(live) >= 2:
-        from scipy import stats  # lazily: see binomial_interval in groups.py
-
         samples = [kept[j] for j in live]
-        p = stats.levene(*samples, center="median").pvalue
+        p = levene_median_pvalue(samples)
         if np.isfinite(p) and p > pool_pvalue:
             num = sum(float(np.sum(s**2)) for s in samples)
             den = sum(max(len(s) - 1, 1) for s in samples)
@@ -122,9 +120,27 @@ def step_threshold(sigma: np.ndarray, factor: float, floor: float) -> np.ndarray
 @lru_cache(maxsize=None)
 def chi2_threshold(factor: float, d: int) -> float:
     """Threshold of the χ² test on a d-variable displacement with the false-alarm rate of a k-σ test."""
-    from scipy import stats
+    from scipy.special import chdtri, ndtr  # = stats.chi2.isf, stats.norm.sf (see binomial_interval)
 
-    return float(stats.chi2.isf(2.0 * stats.norm.sf(factor), d))
+    return float(chdtri(d, 2.0 * ndtr(-factor)))
+
+
+def levene_median_pvalue(samples: list[np.ndarray]) -> float:
+    """p-value of the Brown–Forsythe test (Levene's, centred at the medians) that the samples share
+    one variance: ``scipy.stats.levene(*samples, center="median").pvalue``, bit for bit, without
+    importing scipy.stats (~1.5 s of CPU per learning process)."""
+    from scipy.special import fdtrc
+
+    k = len(samples)
+    ni = np.array([len(s) for s in samples], float)
+    n = ni.sum()
+    z = [np.abs(s - np.median(s)) for s in samples]
+    zi = np.array([zz.mean() for zz in z])
+    zbar = np.sum(zi * ni) / n
+    num = (n - k) * np.sum(ni * (zi - zbar) ** 2)
+    den = (k - 1) * sum(np.sum((zz - m) ** 2) for zz, m in zip(z, zi))
+    with np.errstate(divide="ignore", invalid="ignore"):  # no spread at all: NaN, as scipy.stats gives
+        return float(fdtrc(k - 1, n - k, num / den))
 
 
 def change_point(rest: list[float], current: float) -> tuple[float, float, int]:
