@@ -4,6 +4,8 @@
   p0, found by bracketing: it lands on F = 0 and picks the nearer of two roots;
 * the hand's reach (Gauss–Newton per point, stopping early, restarting only where a bound held a
   point) gives the residuals of the plain iteration on every point, in reach and out of it;
+* the via point's candidate search solves the middle candidate's push first and stops there when the
+  hand can follow it, answering exactly what the full search over every candidate answers;
 * a loaded model carries the planner's per-model caches (so its first plan builds nothing), and a
   push map read back from a file is the map that was written (its kernel width is not chosen again).
 """
@@ -111,3 +113,51 @@ def test_a_push_map_read_back_is_the_map_written():
     bad["params"][2] = np.nan
     with pytest.raises(ModelFormatError):
         GroupMap.from_arrays(bad)
+
+
+def _full_search(hr, qs, shift):
+    """The via point's candidate search as it was (issue 13b): every candidate's push end, then the
+    whole paths of those whose end is reachable, in order; else the candidate ending nearest the reach."""
+    ends = hr.solve_many(np.array([q + shift for q in qs]))[1]
+    best = (qs[int(np.argmin(ends))], float(np.min(ends)))
+    for k in [k for k in range(len(qs)) if ends[k] <= HAND_TOL]:
+        miss = float(np.max(hr.solve_many(hr.path_points(qs[k], qs[k] + shift, spacing=0.05))[1]))
+        if miss <= HAND_TOL:
+            return qs[k], miss
+    return best
+
+
+def test_the_via_points_candidate_search_is_the_full_search_solving_only_the_middle_when_it_passes():
+    from planshift.planning.planner import _followable
+
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(0).uniform(lo, hi, (600, 2))
+    hr = HandReach(KinematicMap().fit(th, forward(scene, th)))
+    solved = []
+    real = hr.solve_many
+    hr.solve_many = lambda P, *a, **k: (solved.append(len(np.atleast_2d(P))), real(P, *a, **k))[1]
+    base = np.array(scene.arm.base)
+
+    def at(r, a):
+        return base + r * np.array([np.cos(a), np.sin(a)])
+
+    radial = np.array([np.cos(-0.3), np.sin(-0.3)])
+    cases = {
+        "the middle passes": ([at(1.0, -0.3), at(1.0, -0.25), at(1.0, -0.35)], 0.2 * radial),
+        "the middle's push ends out of reach": ([at(1.35, -0.3), at(1.1, -0.3), at(1.0, -0.3)], 0.2 * radial),
+        # a chord of the ring the hand reaches (0.25 to 1.4 from the base): both ends in reach, its middle not
+        "the middle's push passes out of reach": ([at(0.3, -1.5), at(0.9, -1.0)], at(0.3, 0.4) - at(0.3, -1.5)),
+        "none passes": ([at(1.4, -0.3), at(1.35, -0.3)], 0.3 * radial),
+    }
+    for name, (qs, shift) in cases.items():
+        solved.clear()
+        got = _followable(hr, qs, shift)
+        n_new = sum(solved)
+        want = _full_search(hr, qs, shift)
+        assert np.array_equal(got[0], want[0]) and got[1] == want[1], name
+        if name == "the middle passes":
+            assert got[1] <= HAND_TOL and n_new == len(hr.path_points(qs[0], qs[0] + shift, spacing=0.05))
+        else:
+            assert not np.array_equal(got[0], qs[0]) or got[1] > HAND_TOL, name

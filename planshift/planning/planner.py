@@ -399,23 +399,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         qs = [c_n * n_out + v * lat for v in lats]
         best = (qs[0], 0.0)
         if pushed_total is not None and b.pusher == 0:
-            hr = hand_reach(model)
-            shift = gmap.dfollow(pushed_total)
-            ends = hr.solve_many(np.array([q + shift for q in qs]))[1]  # the path's end first: cheap
-            best = (qs[int(np.argmin(ends))], float(np.min(ends)))
-            # the whole paths of the candidates whose end is reachable, in one batch (each point is
-            # solved on its own, so batching changes no residual), then taken in the same order
-            ok = [k for k in range(len(qs)) if ends[k] <= HAND_TOL]
-            paths = [hr.path_points(qs[k], qs[k] + shift, spacing=0.05) for k in ok]
-            res = hr.solve_many(np.vstack(paths))[1] if paths else np.empty(0)
-            cuts = np.cumsum([0] + [len(pp) for pp in paths])
-            for j, k in enumerate(ok):
-                miss = float(np.max(res[cuts[j]:cuts[j + 1]]))
-                if miss <= HAND_TOL:
-                    best = (qs[k], miss)
-                    break
-                if best[1] > HAND_TOL and miss < best[1]:
-                    best = (qs[k], miss)
+            best = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total))
         p0, info_reach = best
     else:
         p0 = np.median(cand, axis=0)
@@ -433,6 +417,33 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         p, info["refined"] = p0, False  # F = 0 is far from every observed contact here: trust the data
     info["contact_quality"] = round(contact_quality(model, b, p, n_out, y), 4)
     return p, info
+
+
+def _followable(hr, qs: list, shift: np.ndarray) -> tuple[np.ndarray, float]:
+    """(candidate, residual): the first of ``qs`` (the face's middle first) whose whole push, the
+    segment q → q + shift, the hand can follow (largest residual ≤ HAND_TOL); if none can, the one
+    whose push ends nearest the reach, with that distance (DESIGN 10).
+
+    The middle candidate's path is solved first, on its own: it usually passes, and then no other
+    candidate's end or path is solved at all — the out-of-reach ones cost the most (their
+    Gauss–Newton restarts).  Every point is solved on its own (:meth:`HandReach.solve_many`), so which
+    points share a call changes no residual, and the answer is the full search's.
+    """
+    first = hr.solve_many(hr.path_points(qs[0], qs[0] + shift, spacing=0.05))[1]
+    if float(np.max(first)) <= HAND_TOL:
+        return qs[0], float(np.max(first))
+    ends = hr.solve_many(np.array([q + shift for q in qs]))[1]  # the paths' ends first: cheap
+    best = (qs[int(np.argmin(ends))], float(np.min(ends)))
+    # the whole paths of the other candidates whose end is reachable, in one batch, taken in order
+    ok = [k for k in range(1, len(qs)) if ends[k] <= HAND_TOL]
+    paths = [hr.path_points(qs[k], qs[k] + shift, spacing=0.05) for k in ok]
+    res = hr.solve_many(np.vstack(paths))[1] if paths else np.empty(0)
+    cuts = np.cumsum([0] + [len(pp) for pp in paths])
+    for j, k in enumerate(ok):
+        miss = float(np.max(res[cuts[j]:cuts[j + 1]]))
+        if miss <= HAND_TOL:
+            return qs[k], miss
+    return best
 
 
 #: how far along the push normal the via point may move from the contact it starts at
