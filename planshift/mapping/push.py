@@ -133,8 +133,7 @@ class PushMap:
         """
         lam = self.prior * self.u2_
         du, dv = self.du_, self.dv_
-        uu = np.einsum("ni,nk->nik", du, du)
-        uv = np.einsum("ni,nj->nij", du, dv)
+        uu, uv = self._outer_products()
         W = K
         P = None
         for it in range(4):
@@ -146,6 +145,16 @@ class PushMap:
             B = np.einsum("qn,nij->qij", W, uv) + lam * self.P_global_.T[None]
             P = np.transpose(np.linalg.solve(A, B), (0, 2, 1))
         return P
+
+    def _outer_products(self) -> tuple[np.ndarray, np.ndarray]:
+        """Δu Δuᵀ and Δu Δvᵀ of every pushing step: they do not depend on the query, so they are
+        computed once per fit rather than on every local fit (the planner's and the controller's)."""
+        cached = self.__dict__.get("_outer")
+        if cached is None or cached[0] is not self.du_ or cached[1] is not self.dv_:
+            du, dv = self.du_, self.dv_
+            cached = (du, dv, np.einsum("ni,nk->nik", du, du), np.einsum("ni,nj->nij", du, dv))
+            self._outer = cached
+        return cached[2], cached[3]
 
     def _local_P(self, Zq: np.ndarray, h: float) -> np.ndarray:
         return self._solve_P(self._weights(Zq, h))
