@@ -127,13 +127,16 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
                                   poolclass=sa.pool.NullPool)
 
+    wal = [read_only]  # WAL mode is a property of the database file: set (and checked) once
+
     @event.listens_for(engine, "connect")
     def _connect(dbapi_conn: sqlite3.Connection, _record: Any) -> None:
         dbapi_conn.isolation_level = None  # SQLAlchemy emits BEGIN itself (below)
-        if not read_only:
+        if not wal[0]:
             mode = dbapi_conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
             if str(mode).lower() != "wal":
                 raise sqlite3.OperationalError(f"SQLite refused WAL journal mode (got {mode!r})")
+            wal[0] = True
         dbapi_conn.execute("PRAGMA synchronous=FULL")
         dbapi_conn.execute("PRAGMA foreign_keys=ON")
 

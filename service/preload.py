@@ -1,7 +1,8 @@
 """Loading models ahead of their first plan (a mixin of :class:`service.core.Core`).
 
 A model's first load (~0.2-0.4 s: parsing its arrays, rebuilding its mappings, the planner's
-per-model caches, :meth:`planshift.Model.prepare`) is paid before its first plan, not by it:
+per-model caches, :meth:`planshift.Model.prepare`) is paid before its first plan, not by it, and so
+are the process's own first uses of the plan path (:meth:`Preloading.warm_up`):
 
 * at start-up, for the most recent ready models (up to ``PLANSHIFT_MODEL_CACHE_SIZE``), in a thread:
   the server answers at once (importing the library and loading take seconds of CPU), ``/readyz``
@@ -29,12 +30,14 @@ log = logging.getLogger("planshift.service")
 
 
 class Preloading:
-    """Needs ``self.store``, ``self.settings``, ``self._models`` (an LRU of id -> (sha256, Model)) and
-    ``self._stop`` (a threading.Event set on close)."""
+    """Needs ``self.store``, ``self.settings``, ``self._models`` (an LRU of id -> (sha256, Model)),
+    ``self._ready`` (an LRU of id -> the ready row of that Model) and ``self._stop`` (a threading.Event
+    set on close)."""
 
     store: Any
     settings: Any
     _models: Any
+    _ready: Any
     _stop: Any
 
     def start_preloading(self) -> None:
@@ -45,11 +48,23 @@ class Preloading:
 
         def run() -> None:
             try:
+                self.warm_up()
                 self.preload()
             finally:
                 self.preloaded.set()
 
         threading.Thread(target=run, name="planshift-preload-start", daemon=True).start()
+
+    def warm_up(self) -> None:
+        """What the first plan request would otherwise pay once per process, paid at start-up: importing
+        the library's planning modules (~100 ms of CPU, most of a first plan's) and compiling the plan
+        path's SQL statements (:meth:`service.store.Store.warm_up`)."""
+        try:
+            from planshift import Controller, Plan, plan  # noqa: F401 - imported for their modules
+
+            self.store.warm_up()
+        except Exception:  # noqa: BLE001 - only saves time; the first plan does it otherwise
+            log.warning("plan path not warmed up", exc_info=True)
 
     def wait_loading(self, model_id: str, timeout: float = 120.0) -> None:
         """If ``model_id`` is being loaded ahead right now, wait for that load (then it is cached)."""
@@ -88,6 +103,7 @@ class Preloading:
                 failed.add((row.id, row.sha256))  # not again (the poller): its first request marks it corrupt
                 return False
             self._models.put(row.id, (row.sha256, model))
+            self._ready.put(row.id, row)  # its first plan need not read the row again
         finally:
             with self._loading_lock:
                 self._loading.pop(row.id, None)

@@ -139,6 +139,7 @@ def finite_json(obj: Any) -> Any:
 
 
 M, J, P, S, A = db.models, db.jobs, db.plans, db.plan_states, db.artifacts
+_INHERITED: list[Any] = []  # a forked child's copies of its parent's idle connections (Store.forget_after_fork)
 
 
 def _model_row(r: sa.Row) -> ModelRow:
@@ -157,6 +158,7 @@ class Store:
         self.url = db.normalise_url(url) if url else db.default_url(self.data_dir)
         self.sqlite = db.is_sqlite(self.url)
         self._engine: Engine | None = None
+        self._holder: Any = None  # SQLite: the idle connection that keeps the WAL (see _hold_wal)
         self.recovered: dict[str, int] = {}
         self.revision = ""
 
@@ -174,14 +176,38 @@ class Store:
         except BaseException:
             self.close()
             raise
+        self._hold_wal()
         if recover:
             self.recovered = self.recover()
         return self
 
     def close(self) -> None:
+        self._release_wal()
         if self._engine is not None:
             self._engine.dispose()
             self._engine = None
+
+    def _hold_wal(self) -> None:
+        """SQLite: keep one idle connection open for as long as the store is open.
+
+        Every transaction has a connection of its own (NullPool, :func:`service.db.make_engine`), and
+        closing the *last* connection to a WAL database checkpoints the WAL into the database, fsyncs
+        it and deletes the WAL — which the next write creates again: ~10 ms of a plan request, twice
+        over (issue 13).  With this connection open no transaction's connection is the last, and the
+        WAL is checkpointed as it fills, as SQLite intends.  A write refused for want of space lets go
+        of it (:meth:`_release_wal`), so that the space the failed write took in the WAL is given back.
+        """
+        if self.sqlite and self._holder is None and self._engine is not None:
+            self._holder = self._engine.raw_connection()  # the connect event's PRAGMAs; no transaction
+
+    def _release_wal(self) -> None:
+        """Close the idle connection: the last connection's close then checkpoints and deletes the WAL."""
+        holder, self._holder = self._holder, None
+        if holder is not None:
+            try:
+                holder.close()
+            except Exception:  # noqa: BLE001 - closing frees what it can; nothing to report
+                pass
 
     @property
     def engine(self) -> Engine:
@@ -196,14 +222,21 @@ class Store:
         ``redoable``: a write the client can redo (SQLite commits it without waiting for the disk,
         see :func:`service.db.make_engine`; PostgreSQL ignores it).
         """
-        if not redoable:
-            with self.engine.begin() as conn:
-                yield conn
-            return
-        with self.engine.connect() as raw:
-            conn = raw.execution_options(planshift_redoable=True)
-            with conn.begin():
-                yield conn
+        try:
+            if not redoable:
+                with self.engine.begin() as conn:
+                    yield conn
+            else:
+                with self.engine.connect() as raw:
+                    conn = raw.execution_options(planshift_redoable=True)
+                    with conn.begin():
+                        yield conn
+        except Exception as exc:
+            if self.sqlite and db.is_disk_full(exc):
+                self._release_wal()  # the failed write's WAL frames: given back once its connection closes
+            raise
+        if self._holder is None:
+            self._hold_wal()  # a write went through again (after a full disk)
 
     @contextmanager
     def _read(self) -> Iterator[Connection]:
@@ -212,6 +245,9 @@ class Store:
 
     def forget_after_fork(self) -> None:
         """In a forked child: drop the parent's pooled connections without closing them (they are the parent's)."""
+        if self._holder is not None:
+            _INHERITED.append(self._holder)  # the parent's: never closed (nor checkpointed) from here
+            self._holder = None
         if self._engine is not None:
             self._engine.dispose(close=False)
             self._engine = None
@@ -393,14 +429,38 @@ class Store:
         return [JobRow(**r._mapping) for r in rows]
 
     # ------------------------------------------------------------------ plans
-    def create_plan(self, *, model_id: str, request: dict[str, Any], plan: dict[str, Any]) -> PlanRow:
+    def create_plan(self, *, model_id: str, request: dict[str, Any], plan: dict[str, Any],
+                    sha256: str | None = None) -> PlanRow:
+        """Store a plan of a ready model (with ``sha256``: of that artifact); :class:`ConflictError` if it
+        is not.  Returns the row as :meth:`get_plan` would read it back, without reading it back.
+
+        One statement, built once (:data:`_PLAN_INSERT`): the row is inserted only if the model is
+        ready, and the id it returns says that it was (PostgreSQL's driver reports no row count for it).
+        """
         plan_id = new_id("pln")
+        request_text, plan_text, now = dumps(request), dumps(finite_json(plan)), time.time()
+        values = {"id": plan_id, "model_id": model_id, "request": request_text, "plan": plan_text,
+                  "created_at": now, "ready_id": model_id, "ready_sha": sha256}
         with self._tx(redoable=True) as c:
-            if c.execute(sa.select(M.c.id).where(M.c.id == model_id, M.c.state == "ready")).first() is None:
+            if c.execute(_PLAN_INSERT[sha256 is not None], values).first() is None:
                 raise ConflictError(f"model {model_id} is no longer ready")
-            c.execute(P.insert().values(id=plan_id, model_id=model_id, request=dumps(request),
-                                        plan=dumps(finite_json(plan)), created_at=time.time()))
-        return self.get_plan(plan_id)
+        return PlanRow(id=plan_id, model_id=model_id, request=json.loads(request_text), plan=json.loads(plan_text),
+                       created_at=now)
+
+    def warm_up(self) -> None:
+        """Run the plan path's statements once, writing nothing, so that SQLAlchemy has compiled them
+        before the first request: the plan insert for a model that does not exist inserts no row."""
+        missing = new_id("warm")
+        values = {"id": missing, "model_id": missing, "request": "{}", "plan": "{}", "created_at": 0.0,
+                  "ready_id": missing, "ready_sha": missing}
+        with self._tx(redoable=True) as c:
+            for stmt in _PLAN_INSERT:
+                c.execute(stmt, values).all()
+        for read in (self.get_model, self.get_plan):
+            try:
+                read(missing)
+            except NotFoundError:
+                pass
 
     def get_plan(self, plan_id: str) -> PlanRow:
         with self._read() as c:
@@ -439,6 +499,20 @@ class Store:
     def snapshot(self) -> dict[str, Any]:
         """Every row (artifacts by checksum and size): to check that a bad request changed nothing."""
         return _snapshot(self.engine)
+
+
+def _plan_insert(with_sha: bool) -> sa.Insert:
+    """INSERT INTO plans ... SELECT the values WHERE the model is ready (and has that artifact)."""
+    cols = ("id", "model_id", "request", "plan", "created_at")
+    ready = [M.c.id == sa.bindparam("ready_id"), M.c.state == "ready"]
+    if with_sha:
+        ready.append(M.c.sha256 == sa.bindparam("ready_sha"))
+    values = sa.select(*(sa.bindparam(c, type_=P.c[c].type) for c in cols)).where(sa.exists().where(*ready))
+    return P.insert().from_select(list(cols), values).returning(P.c.id)  # a row back: it was ready
+
+
+#: the plan insert without and with the artifact check; built once, so a request does not build it again
+_PLAN_INSERT = (_plan_insert(False), _plan_insert(True))
 
 
 def _snapshot(engine: Engine) -> dict[str, Any]:

@@ -1,0 +1,160 @@
+"""A plan request for a model the service has loaded is one database transaction (issue 13), and the
+database still has the last word.
+
+* the plan path opens one connection (before: three — the model's row, the plan's insert, the plan
+  read back), and the row it answers with is the row stored;
+* a model deleted, or marked corrupt, by another process after this one cached it is answered from
+  what the database holds now (404, 409 ``model-corrupt``), never planned on and stored;
+* SQLite keeps its WAL between transactions (an idle connection held), and a write refused for want of
+  space lets go of it, so that the failed write's space is free for the next one.
+
+Real SQLite, the real paper model; the connections are counted by SQLAlchemy's ``connect`` event.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+from contextlib import contextmanager
+
+import pytest
+import sqlalchemy as sa
+
+from service import db
+from service import store as st
+from service.core import Core
+from service.problems import ServiceError
+from service.settings import Settings
+
+TARGET = {"0": 1.3, "1": 0.6}  # Task 1: the hand to [1.3, 0.6]
+
+
+def _scene():
+    from planshift.world.scene import load_scene
+
+    return load_scene("paper").model_dump()
+
+
+def _stored_model(store, data: bytes):
+    m, j = store.create_learning(scene=_scene(), scene_name="paper", seed=0, budget=None, runner="local",
+                                 max_running=4, max_queued=8)
+    store.job_started(j.id, None)
+    store.job_succeeded(j.id, data=data, summary={})
+    return store.get_model(m.id)
+
+
+@pytest.fixture(scope="module")
+def artifact(paper_model):
+    return paper_model.to_bytes()
+
+
+@pytest.fixture(scope="module")
+def state():
+    from planshift.world.simulator import World
+
+    obs = World("paper").reset(seed=0)
+    return [float(v) for v in obs.y], [float(v) for v in obs.theta]
+
+
+@pytest.fixture
+def served(tmp_path, artifact):
+    """(Core with two ready models loaded ahead, their rows, another process's Store on the same data)."""
+    s = st.Store(tmp_path / "d").open()
+    rows = [_stored_model(s, artifact), _stored_model(s, artifact)]
+    s.close()
+    core = Core(Settings(data_dir=tmp_path / "d"))
+    other = st.Store(tmp_path / "d").open()
+    try:
+        assert core.preloaded.wait(120)
+        yield core, rows, other
+    finally:
+        other.close()
+        core.close()
+
+
+def test_a_plan_on_a_loaded_model_is_one_connection_and_answers_the_row_stored(served, state):
+    core, rows, _ = served
+    opened = []
+    sa.event.listen(core.store.engine, "connect", lambda *_: opened.append(1))
+    obs, joints = state
+    prow = core.create_plan(rows[0].id, obs, joints, TARGET)
+    assert len(opened) == 1
+    assert prow == core.store.get_plan(prow.id)
+
+
+def test_a_model_deleted_or_marked_corrupt_elsewhere_is_answered_as_the_database_says(served, state):
+    core, (kept, gone), other = served
+    obs, joints = state
+    for row in (kept, gone):
+        core.create_plan(row.id, obs, joints, TARGET)  # both cached and planned on
+    other.mark_corrupt(kept.id, kept.sha256, "its bytes were altered")
+    plans = len(other.snapshot()["tables"]["plans"])
+    with pytest.raises(ServiceError) as exc:
+        core.create_plan(kept.id, obs, joints, TARGET)
+    assert (exc.value.status, exc.value.slug) == (409, "model-corrupt")
+    other.delete_model(gone.id)
+    with pytest.raises(ServiceError) as exc:
+        core.create_plan(gone.id, obs, joints, TARGET)
+    assert (exc.value.status, exc.value.slug) == (404, "not-found")
+    assert len(other.snapshot()["tables"]["plans"]) == plans - 1  # the deleted model's plan went with it; none added
+
+
+def test_sqlite_keeps_its_wal_between_transactions_and_gives_a_full_disks_space_back(tmp_path):
+    """With one idle connection held, closing a transaction's connection does not checkpoint and delete
+    the WAL (which the next write would create again); a write refused for want of space lets go of it,
+    so the space the failed write took is free again for the next one (a small real tmpfs; root, as CI)."""
+    s = st.Store(tmp_path / "d").open()
+    try:
+        row = _stored_model(s, b"a model's bytes")
+        s.create_plan(model_id=row.id, request={"target": {}}, plan={"feasible": True})
+        assert (tmp_path / "d" / "planshift.sqlite3-wal").exists()
+    finally:
+        s.close()
+    with tmpfs(tmp_path / "small", "8m") as mnt:
+        s = st.Store(mnt / "d").open()
+        try:
+            row = _stored_model(s, b"a model's bytes")
+            m, j = s.create_learning(scene=_scene(), scene_name="paper", seed=1, budget=None)
+            s.job_started(j.id, None)
+            _fill(mnt, leave=96 * 1024)
+            before = _free(mnt)
+            with pytest.raises(sa.exc.OperationalError) as exc:
+                s.job_succeeded(j.id, data=os.urandom(300_000), summary={})  # a model that does not fit
+            assert db.is_disk_full(exc.value)
+            assert _free(mnt) >= before  # the space the failed write took in the WAL was given back
+            assert s.job_finished_badly(j.id, state="failed", error="storage full")
+            s.create_plan(model_id=row.id, request={"target": {}}, plan={"feasible": True})  # and it serves on
+        finally:
+            s.close()
+
+
+def _free(path) -> int:
+    v = os.statvfs(path)
+    return v.f_bavail * v.f_frsize
+
+
+def _fill(mnt, leave: int):
+    """A file filling ``mnt`` up to ``leave`` bytes."""
+    filler = mnt / "filler"
+    with open(filler, "wb") as f:
+        left = _free(mnt) - leave
+        while left > 0:
+            try:
+                f.write(b"\0" * min(left, 1 << 16))
+                f.flush()
+            except OSError:
+                break
+            left -= min(left, 1 << 16)
+    return filler
+
+
+@contextmanager
+def tmpfs(path, size: str):
+    """A small real file system mounted at ``path`` (needs root, as CI has)."""
+    path.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0:
+        pytest.fail("this test mounts a small tmpfs and needs root (CI runs as root)")
+    subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0755", "tmpfs", str(path)], check=True)
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
