@@ -119,13 +119,15 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         path = sa.make_url(url).database
         engine = sa.create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", poolclass=sa.pool.NullPool)
     else:
-        # A new connection per transaction (NullPool).  A pool of open connections was measured
-        # faster (issue 13: ~8 ms less CPU per plan, no WAL checkpoint and re-creation per close),
-        # but with the connections kept open a full disk stayed full for SQLite: the job could not
-        # even be marked failed (tests/test_service_defects.py, full disk), so it stayed "running".
-        # Closing the last connection checkpoints and deletes the WAL, which frees that space.
+        # A pool of open connections: opening one per transaction (NullPool) cost ~3 ms of a plan
+        # request (the file, the PRAGMAs, SQLite parsing the schema again) -- issue 13.  With 13b's pool a
+        # full disk stayed full (the WAL held the failed write's space) and a learn job could not be
+        # marked failed (tests/test_service_defects.py, full disk): so a write refused for want of space
+        # now closes every idle connection, the pool's and the one that keeps the WAL
+        # (service.store.Store._tx), and the last close checkpoints and deletes the WAL, which gives the
+        # space back -- what closing a NullPool connection did.
         engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
-                                  poolclass=sa.pool.NullPool)
+                                  poolclass=sa.pool.QueuePool, pool_size=4, max_overflow=12)
 
     wal = [read_only]  # WAL mode is a property of the database file: set (and checked) once
 

@@ -151,7 +151,7 @@ def _model_row(r: sa.Row) -> ModelRow:
 
 
 class Store:
-    """Access to the database; thread-safe (one SQLAlchemy engine, a connection per operation)."""
+    """Access to the database; thread-safe (one SQLAlchemy engine, a pooled connection per operation)."""
 
     def __init__(self, data_dir: str | os.PathLike[str], url: str | None = None) -> None:
         self.data_dir = Path(data_dir)
@@ -190,15 +190,18 @@ class Store:
     def _hold_wal(self) -> None:
         """SQLite: keep one idle connection open for as long as the store is open.
 
-        Every transaction has a connection of its own (NullPool, :func:`service.db.make_engine`), and
-        closing the *last* connection to a WAL database checkpoints the WAL into the database, fsyncs
-        it and deletes the WAL — which the next write creates again: ~10 ms of a plan request, twice
-        over (issue 13).  With this connection open no transaction's connection is the last, and the
-        WAL is checkpointed as it fills, as SQLite intends.  A write refused for want of space lets go
-        of it (:meth:`_release_wal`), so that the space the failed write took in the WAL is given back.
+        Closing the *last* connection to a WAL database checkpoints the WAL into the database, fsyncs it
+        and deletes the WAL — which the next write creates again: ~10 ms of a plan request (issue 13),
+        whenever the pool (:func:`service.db.make_engine`) held no idle connection.  With this one
+        open, the WAL is checkpointed as it fills, as SQLite intends.  A write refused for want of
+        space lets go of it and of the pool's (:meth:`_tx`), so that the space the failed write took in
+        the WAL is given back.
         """
         if self.sqlite and self._holder is None and self._engine is not None:
             self._holder = self._engine.raw_connection()  # the connect event's PRAGMAs; no transaction
+            # what the WAL holds now goes into the database file while there is room for it: a
+            # checkpoint can only give the WAL's space back if the file it copies into can grow
+            self._holder.cursor().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
 
     def _release_wal(self) -> None:
         """Close the idle connection: the last connection's close then checkpoints and deletes the WAL."""
@@ -233,7 +236,11 @@ class Store:
                         yield conn
         except Exception as exc:
             if self.sqlite and db.is_disk_full(exc):
-                self._release_wal()  # the failed write's WAL frames: given back once its connection closes
+                # every idle connection closed (the failed one is back in the pool): the last close
+                # checkpoints and deletes the WAL, so the space the failed write took in it is free again
+                self._release_wal()
+                if self._engine is not None:
+                    self._engine.dispose()
             raise
         if self._holder is None:
             self._hold_wal()  # a write went through again (after a full disk)

@@ -1,14 +1,14 @@
 """A plan request for a model the service has loaded is one database transaction (issue 13), and the
 database still has the last word.
 
-* the plan path opens one connection (before: three — the model's row, the plan's insert, the plan
+* the plan path is one transaction (before: three — the model's row, the plan's insert, the plan
   read back), and the row it answers with is the row stored;
 * a model deleted, or marked corrupt, by another process after this one cached it is answered from
   what the database holds now (404, 409 ``model-corrupt``), never planned on and stored;
 * SQLite keeps its WAL between transactions (an idle connection held), and a write refused for want of
   space lets go of it, so that the failed write's space is free for the next one.
 
-Real SQLite, the real paper model; the connections are counted by SQLAlchemy's ``connect`` event.
+Real SQLite, the real paper model; the transactions are counted by SQLAlchemy's ``begin`` event.
 """
 from __future__ import annotations
 
@@ -71,13 +71,13 @@ def served(tmp_path, artifact):
         core.close()
 
 
-def test_a_plan_on_a_loaded_model_is_one_connection_and_answers_the_row_stored(served, state):
+def test_a_plan_on_a_loaded_model_is_one_transaction_and_answers_the_row_stored(served, state):
     core, rows, _ = served
-    opened = []
-    sa.event.listen(core.store.engine, "connect", lambda *_: opened.append(1))
+    began = []
+    sa.event.listen(core.store.engine, "begin", lambda *_: began.append(1))
     obs, joints = state
     prow = core.create_plan(rows[0].id, obs, joints, TARGET)
-    assert len(opened) == 1
+    assert len(began) == 1
     assert prow == core.store.get_plan(prow.id)
 
 
