@@ -161,3 +161,15 @@ def test_the_via_points_candidate_search_is_the_full_search_solving_only_the_mid
             assert got[1] <= HAND_TOL and n_new == len(hr.path_points(qs[0], qs[0] + shift, spacing=0.05))
         else:
             assert not np.array_equal(got[0], qs[0]) or got[1] > HAND_TOL, name
+
+
+def test_the_nearest_point_of_each_reach_cell_is_the_per_cell_minimum():
+    from planshift.planning.planner import _nearest_in_cells
+
+    rng = np.random.default_rng(4)
+    for dim in (1, 2):
+        cells = [rng.normal(size=(int(n), dim)) for n in rng.integers(1, 30, 25)]
+        goal = rng.normal(size=dim)
+        want = [float(np.min(np.linalg.norm(pts - goal, axis=1))) for pts in cells]
+        assert _nearest_in_cells(cells, goal) == want
+    assert _nearest_in_cells([], np.zeros(2)) == []

@@ -194,8 +194,9 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
     # step 3: g† — bins of the current positions, boundary parameters whose R holds the target
     want_bins = tuple(bin_label(y[model.groups[h]], model.settings.bin_width) for h in chain[1:])
     best = None
-    for g, pts in model.reach.cells_of(tau):
-        dist = float(np.min(np.linalg.norm(pts - goal, axis=1)))
+    cells = list(model.reach.cells_of(tau))
+    near = _nearest_in_cells([pts for _, pts in cells], goal)
+    for (g, _), dist in zip(cells, near):
         if dist > model.reach.radius[group]:
             continue
         off = sum(abs(int(a.split(";")[0]) - int(b.split(";")[0])) for (_, a), b in zip(g, want_bins))
@@ -232,13 +233,25 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
     if best is not None:
         (off, _), dist = best[0], best[2]
     else:  # how far past the observed data the target lies
-        off, dist = 0, min((float(np.min(np.linalg.norm(pts - goal, axis=1))) for _, pts in model.reach.cells_of(tau)),
-                           default=None)
+        off, dist = 0, min(near, default=None)
     return Plan(target=tgt, group=group, target_mode=tau[-1], tau=tau, g=g,
                 mode_sequence=[model.mode_groups(m) for m in tau], via_points=via, predicted=predicted,
                 reach_relaxed=off > 0, reach_distance=None if dist is None else round(dist, 5),
                 reach_extrapolated=best is None, chain=list(chain),
                 timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
+
+
+def _nearest_in_cells(cells: list[np.ndarray], goal: np.ndarray) -> list[float]:
+    """For each cell D_τ(g) (III.30), the distance from ``goal`` to its nearest point.
+
+    One vectorised distance over all cells' points and a segmented minimum, instead of a norm per
+    cell (a transition sequence has dozens of cells; each row's norm is the same either way).
+    """
+    sizes = [len(pts) for pts in cells]
+    if not cells or min(sizes) == 0:  # an empty cell: the plain minimum says what is wrong
+        return [float(np.min(np.linalg.norm(pts - goal, axis=1))) for pts in cells]
+    d = np.linalg.norm(np.concatenate(cells) - goal, axis=1)
+    return [float(v) for v in np.minimum.reduceat(d, np.cumsum([0] + sizes[:-1]))]
 
 
 #: a target this far past where a group was seen stopped is refused
