@@ -201,7 +201,10 @@ class Store:
             self._holder = self._engine.raw_connection()  # the connect event's PRAGMAs; no transaction
             # what the WAL holds now goes into the database file while there is room for it: a
             # checkpoint can only give the WAL's space back if the file it copies into can grow
-            self._holder.cursor().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
+            try:
+                self._holder.cursor().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
+            except Exception:  # noqa: BLE001 - busy or short of space: SQLite checkpoints later itself
+                pass
 
     def _release_wal(self) -> None:
         """Close the idle connection: the last connection's close then checkpoints and deletes the WAL."""
