@@ -14,6 +14,7 @@ import logging
 import threading
 from typing import Any
 
+from planshift import PlanshiftError
 from service import store as st
 from service.problems import ServiceError
 
@@ -145,6 +146,11 @@ class LibraryWork:
                 return self._plan_and_store(hit[0], hit[1], observation, joints, target)
             except st.ConflictError:  # deleted, marked corrupt or relearned since it was cached
                 self._ready.pop(model_id)
+            except (ServiceError, PlanshiftError):
+                # a refusal (422) was decided without the database: a model deleted or marked
+                # corrupt elsewhere meanwhile answers for what the database holds (404, 409) instead
+                self.ready_model_row(model_id)
+                raise
         row = self.ready_model_row(model_id)  # answers for what the database holds now (404, 409)
         try:
             return self._plan_and_store(row, self.load_model(row), observation, joints, target)

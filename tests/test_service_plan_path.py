@@ -98,6 +98,21 @@ def test_a_model_deleted_or_marked_corrupt_elsewhere_is_answered_as_the_database
     assert len(other.snapshot()["tables"]["plans"]) == plans - 1  # the deleted model's plan went with it; none added
 
 
+def test_a_target_refused_on_a_model_gone_elsewhere_is_answered_as_the_database_says(served, state):
+    """The refusal (422) is decided on the cached model before any database access: a model deleted or
+    marked corrupt elsewhere meanwhile must still answer 404 / 409, not "unreachable target"."""
+    core, (kept, gone), other = served
+    obs, joints = state
+    for row in (kept, gone):
+        core.create_plan(row.id, obs, joints, TARGET)  # both cached
+    other.mark_corrupt(kept.id, kept.sha256, "its bytes were altered")
+    other.delete_model(gone.id)
+    for row, answer in ((kept, (409, "model-corrupt")), (gone, (404, "not-found"))):
+        with pytest.raises(ServiceError) as exc:
+            core.create_plan(row.id, obs, joints, {"3": 3.0})  # the disc past its rail: refused
+        assert (exc.value.status, exc.value.slug) == answer
+
+
 def test_sqlite_keeps_its_wal_between_transactions_and_gives_a_full_disks_space_back(tmp_path):
     """With one idle connection held, closing a transaction's connection does not checkpoint and delete
     the WAL (which the next write would create again); a write refused for want of space lets go of it,
