@@ -122,8 +122,12 @@ def staging_point(model, b, y: np.ndarray, point, normal, distance: float) -> np
     if b.pusher != 0 or len(point) != 2:
         return point + distance * normal
     n, c = _halfplanes(object_polygon(model, b, y))
-    # how far along the normal the point must move to leave every half-plane facing it
-    out = max(max([(ci - ni @ point) / (ni @ normal) for ni, ci in zip(n, c) if ni @ normal > 0.3], default=0.0), 0.0)
+    # how far along the normal the point must move to leave the polygon: 0 when it is outside
+    # already; else where the ray first crosses a side facing it (the polygon is convex, so
+    # leaving one half-plane is leaving it — leaving every facing one would overshoot at a corner)
+    inside = bool(np.all(n @ point <= c))
+    out = min([(ci - ni @ point) / (ni @ normal) for ni, ci in zip(n, c) if ni @ normal > 0.3], default=0.0) if inside else 0.0
+    out = max(out, 0.0)
     # near the edge of the hand's reach the full distance may be out of it: come in closer
     tries = [point + (out + f * distance) * normal for f in (1.0, 0.5, 0.25, 0.1)]
     ok = hand_reach(model).solve_many(np.array(tries))[1] <= HAND_TOL
