@@ -382,7 +382,9 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     n_out = b.push_normal(gmap, np.sign(want) if np.any(want) else signs[match][0])
     u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
     straight = np.abs(u @ -n_out) > 0.9 if seen.shape[1] > 1 else np.ones(len(seen), bool)
-    cand = seen[match & straight] if np.any(match & straight) else seen[match]
+    # a face needs a few contacts: with fewer straight ones than MIN_FACE, one spurious step
+    # (a push label under noise with the hand elsewhere) would place the via point alone
+    cand = seen[match & straight] if np.count_nonzero(match & straight) >= MIN_FACE else seen[match]
     # the middle of the face: on the face line (median along the normal), halfway across the
     # contacts' lateral extent — corners slip, and contacts often cluster near both corners
     if cand.shape[1] == 2:
@@ -435,6 +437,8 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     return p, info
 
 
+#: straight contacts that make a face to choose the via point on (a median of 3 outvotes one outlier)
+MIN_FACE = 3
 #: how far along the push normal the via point may move from the contact it starts at
 PROJECT_REACH = 0.1
 #: points per scan: 41 over ±PROJECT_REACH is a 5 mm grid, the same again inside a bracket 0.125 mm
