@@ -19,6 +19,14 @@ backs off (the hand moves out along the contact normal, or back the way it came)
 re-plans from the current observation, which approaches again from outside and around
 the objects.  There is no fixed number of re-plans: it gives up, with the reason, when
 the step budget is spent or when several recoveries in a row brought the target no closer.
+
+Going around in joint space (ours).  A straight hand step through III.11 can stall where a
+joint sits at the end of its observed range: the hand is then held in a corner of the joint
+range although the waypoint is reachable in another posture.  When a commanded hand step is
+blocked so (the learned kinematics of the exact joint angles says the hand would hardly
+follow it), the controller moves the joints straight toward a posture that puts the hand on
+the waypoint (:class:`planshift.learning.reach_chain.HandReach` over the observed range),
+provided the hand's predicted path on the way keeps out of the objects' polygons.
 """
 from __future__ import annotations
 
@@ -34,6 +42,7 @@ STAGING = 0.05
 BACKOFF = 0.06      # how far the hand backs off before it re-plans
 MAX_FUTILE = 4      # recoveries in a row that bring the target no closer, before giving up
 TOUCH_TRAVEL = 0.15  # the hand moves at most this far past the via point waiting for the object to move
+BLOCKED = 0.25      # a hand step realising less than this share of the commanded one is blocked
 
 
 class Controller:
@@ -63,6 +72,7 @@ class Controller:
         self._cmd = None          # displacement of the target group commanded last step
         self._hand_prev = None
         self._futile, self._best_error = 0, np.inf
+        self._jgoal = None        # (waypoint, posture): going around in joint space toward it
         self._reset_stage()
 
     # -- state -----------------------------------------------------------------------------
@@ -73,6 +83,7 @@ class Controller:
         self.ways = None
         self.anchors: dict = {}
         self.best, self.since, self.unseen, self.touch_travel = np.inf, 0, 0, 0.0
+        self._jgoal = None
         if len(self.chain) == 1:
             self.sub = "target"
 
@@ -144,6 +155,7 @@ class Controller:
             "filter": None if f is None else {"x": arr(f.x), "p": arr(f.p)},
             "cmd": arr(self._cmd), "hand_prev": arr(self._hand_prev),
             "futile": self._futile, "best_error": num(self._best_error),
+            "jgoal": None if self._jgoal is None else [arr(self._jgoal[0]), arr(self._jgoal[1])],
         }
 
     @classmethod
@@ -180,6 +192,8 @@ class Controller:
         ctl._cmd, ctl._hand_prev = arr(state["cmd"]), arr(state["hand_prev"])
         ctl._futile = int(state["futile"])
         ctl._best_error = np.inf if state["best_error"] is None else float(state["best_error"])
+        if state.get("jgoal") is not None:
+            ctl._jgoal = (arr(state["jgoal"][0]), arr(state["jgoal"][1]))
         return ctl
 
     # -- one step ------------------------------------------------------------------------------
@@ -284,6 +298,8 @@ class Controller:
         return None
 
     def _distance(self, y) -> float:
+        if self._jgoal is not None:  # going around in joint space: the posture is what comes closer
+            return float(np.max(np.abs(self._jgoal[1] - self._theta)))
         if self.sub == "target":
             return self.error()
         if self.sub == "route" and self.ways:
@@ -314,8 +330,18 @@ class Controller:
                 d = self.ways[0] - ytip
                 dist = float(np.linalg.norm(d))
             step = d / max(dist, 1e-12) * min(beta, dist)  # Alg. II (c)-i
+            if tip == 0 and self._jgoal is not None:
+                dth = self._around(y, theta, ytip + d, step, None)
+                if dth is not None:  # the filter's motion model: where the kinematics puts the hand
+                    self._cmd = m.kin.predict(theta + dth) - m.kin.predict(theta)
+                    return dth
             r = self.motion.step(y, theta, tip, step, anchors=self.anchors, chain=self.chain,
                                  allow_touch=self._in_the_way(y, tip, ytip + d) if tip != 0 else frozenset())
+            if tip == 0:
+                dth = self._around(y, theta, ytip + d, step, r.dtheta)
+                if dth is not None:
+                    self._cmd = m.kin.predict(theta + dth) - m.kin.predict(theta)
+                    return dth
             if tip == self.plan.group:
                 self._cmd = r.dy[tip]
             return r.dtheta
@@ -342,11 +368,81 @@ class Controller:
                     self._touch_n = n
                     self._touch_from = float(np.linalg.norm(ytip - point))  # the staging point's distance
             step = d / max(dist, 1e-12) * min(beta, dist)
-            return self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors, chain=self.chain).dtheta
+            if tip == 0 and self.ways:
+                dth = self._around(y, theta, self.ways[0], step, None)
+                if dth is not None:
+                    return dth
+            dth = self.motion.step(y, theta, tip, step, keep=tip != 0, anchors=self.anchors, chain=self.chain).dtheta
+            if tip == 0 and self.ways:
+                return self._around(y, theta, self.ways[0], step, dth, fallback=dth)
+            return dth
         # touch: into the boundary until the next group moves
         self.touch_travel += 0.5 * beta
         return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n, chain=self.chain,
                                 allow_touch=frozenset({chain[k + 1]}), anchors=self.anchors).dtheta
+
+    def _around(self, y, theta, way, step, dtheta, *, fallback=None):
+        """The joint step going around toward ``way`` in joint space, or ``fallback``.
+
+        With ``dtheta`` None: continue a detour already begun toward this waypoint.  Otherwise
+        ``dtheta`` is the III.11 step for the hand step ``step``; a detour begins when the learned
+        kinematics says the hand would follow less than BLOCKED of it (a joint at the end of its
+        observed range holds it) and a posture on the waypoint can be reached without the hand's
+        predicted path entering an object.
+        """
+        m = self.model
+        way = np.asarray(way, float)
+        if dtheta is None:
+            if self._jgoal is None or not np.allclose(self._jgoal[0], way):
+                self._end_detour()
+                return fallback
+            return self._joint_step(theta)
+        self._jgoal = None
+        size = float(np.linalg.norm(step))
+        if size < 0.25 * self.hand_step:
+            return fallback
+        done = m.kin.predict(theta + np.asarray(dtheta, float)) - m.kin.predict(theta)
+        if float(done @ step) / size >= BLOCKED * size:
+            return fallback
+        goal = self._posture_for(y, theta, way)
+        if goal is None:
+            return fallback
+        self._jgoal = (way.copy(), goal)
+        self.best, self.since = np.inf, 0
+        return self._joint_step(theta)
+
+    def _posture_for(self, y, theta, way):
+        """Joint angles in the observed range putting the hand on ``way``, reached by a straight
+        joint-space move whose predicted hand path keeps out of every object's polygon (or None)."""
+        from planshift.learning.reach_chain import HAND_TOL, hand_reach
+        from planshift.planning.approach import _inside, segment_hits
+
+        m = self.model
+        goal, miss = hand_reach(m).solve(way)
+        if miss > HAND_TOL:
+            return None
+        path = m.kin.predict(theta[None, :] + np.linspace(0.0, 1.0, 25)[:, None] * (goal - theta)[None, :])
+        hand = y[m.groups[0]]
+        for poly in obstacles(m, y):
+            if _inside(hand, poly):  # touching it now: leaving is not entering
+                continue
+            if any(segment_hits(a, b, poly) for a, b in zip(path[:-1], path[1:])):
+                return None
+        return goal
+
+    def _end_detour(self) -> None:
+        if self._jgoal is not None:  # progress is measured in the hand's space again
+            self._jgoal = None
+            self.best, self.since = np.inf, 0
+
+    def _joint_step(self, theta) -> np.ndarray:
+        """One step of at most the scene's joint step straight toward the detour's posture."""
+        d = self._jgoal[1] - theta
+        top = float(np.max(np.abs(d)))
+        lim = float(self.model.scene.max_joint_step)
+        if top < 1e-3:
+            self._end_detour()
+        return d * min(1.0, lim / max(top, 1e-12))
 
     def _in_the_way(self, y, tip, goal) -> frozenset:
         """The groups the tip must push along to reach ``goal``: those whose observed contact
