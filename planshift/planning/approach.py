@@ -128,10 +128,21 @@ def staging_point(model, b, y: np.ndarray, point, normal, distance: float) -> np
     inside = bool(np.all(n @ point <= c))
     out = min([(ci - ni @ point) / (ni @ normal) for ni, ci in zip(n, c) if ni @ normal > 0.3], default=0.0) if inside else 0.0
     out = max(out, 0.0)
-    # near the edge of the hand's reach the full distance may be out of it: come in closer
+    # near the edge of the hand's reach the full distance may be out of it, and in a gap between
+    # two objects it may lie in the other one (the hand would push that one first): come in closer
     tries = [point + (out + f * distance) * normal for f in (1.0, 0.5, 0.25, 0.1)]
     ok = hand_reach(model).solve_many(np.array(tries))[1] <= HAND_TOL
+    others = [object_polygon(model, model.boundary_between(0, h), y) for h in model.pushed_by(0)
+              if h != b.pushed and _has_contacts(model, h)]
+    free = ok & np.array([not any(_inside(t, poly) for poly in others) for t in tries])
+    if free.any():
+        return tries[int(np.argmax(free))]
     return tries[int(np.argmax(ok))] if ok.any() else tries[-1]
+
+
+def _has_contacts(model, h) -> bool:
+    b = model.boundary_between(0, h)
+    return b is not None and model.map_between(0, h) is not None and b.contact_x is not None and len(b.contact_x) > 0
 
 
 def obstacles(model, y: np.ndarray) -> list[np.ndarray]:
@@ -203,6 +214,10 @@ def route(model, hand: np.ndarray, staging: np.ndarray, polys: list[np.ndarray],
     # a polygon the hand is already in (it overstates the object a little) does not bind
     # the first leg: the hand leaves it the shortest way the graph finds
     around = [p for p in polys if not _inside(hand, p)]
+    # nor does one the staging point lies in (in a gap narrower than the polygons say, between
+    # two objects): with it no path is clear, and the hand would go straight through the rest
+    polys = [p for p in polys if not _inside(staging, p)]
+    around = [p for p in around if not _inside(staging, p)]
 
     def clear(a, b, first=False, last=False):
         # a path keeps at least 40 % of the margin from every polygon — but the staging point
