@@ -73,6 +73,7 @@ class Controller:
         self._hand_prev = None
         self._futile, self._best_error = 0, np.inf
         self._jgoal = None        # (waypoint, posture): going around in joint space toward it
+        self.detours = 0          # joint-space detours begun
         self._reset_stage()
 
     # -- state -----------------------------------------------------------------------------
@@ -156,6 +157,7 @@ class Controller:
             "cmd": arr(self._cmd), "hand_prev": arr(self._hand_prev),
             "futile": self._futile, "best_error": num(self._best_error),
             "jgoal": None if self._jgoal is None else [arr(self._jgoal[0]), arr(self._jgoal[1])],
+            "detours": self.detours,
         }
 
     @classmethod
@@ -192,6 +194,7 @@ class Controller:
         ctl._cmd, ctl._hand_prev = arr(state["cmd"]), arr(state["hand_prev"])
         ctl._futile = int(state["futile"])
         ctl._best_error = np.inf if state["best_error"] is None else float(state["best_error"])
+        ctl.detours = int(state.get("detours", 0))
         if state.get("jgoal") is not None:
             ctl._jgoal = (arr(state["jgoal"][0]), arr(state["jgoal"][1]))
         return ctl
@@ -408,6 +411,7 @@ class Controller:
         if goal is None:
             return fallback
         self._jgoal = (way.copy(), goal)
+        self.detours += 1
         self.best, self.since = np.inf, 0
         return self._joint_step(theta)
 
