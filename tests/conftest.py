@@ -156,6 +156,24 @@ def paper_model_path(paper_model, tmp_path_factory):
     return path
 
 
+def assert_same_learn(a, b):
+    """Two learned models are the same learn: every array bit for bit, every header value and the
+    summary, timings aside (tests/test_service_e2e.py: the service's learn against the library's)."""
+    from planshift.learning import modelio
+
+    meta_a, arrays_a = modelio.split(a.to_tree())
+    meta_b, arrays_b = modelio.split(b.to_tree())
+    assert meta_a.pop("timings").keys() == meta_b.pop("timings").keys()
+    assert meta_a == meta_b
+    assert sorted(arrays_a) == sorted(arrays_b)
+    for name, x in arrays_a.items():
+        y = arrays_b[name]
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    s_a, s_b = a.summary(), b.summary()
+    s_a.pop("timings"), s_b.pop("timings")
+    assert s_a == s_b
+
+
 def first_visits(modes):
     """The modes of an executed sequence in the order each was first entered.
 

@@ -24,6 +24,7 @@ import sqlalchemy as sa
 from service import db
 from service.store import snapshot_of
 from service.testing import LiveServer, LiveWorker, remember_learned
+from conftest import assert_same_learn
 
 pytestmark = pytest.mark.slow
 
@@ -128,6 +129,21 @@ def test_learning_job_reports_progress_and_yields_a_model(learned, http):
     assert png.status_code == 200 and png.headers["content-type"] == "image/png" and png.content[:8] == b"\x89PNG\r\n\x1a\n"
     metrics = http.get("/metrics").text
     assert 'planshift_jobs{state="succeeded"} 1.0' in metrics
+
+
+@EMBEDDED_ONLY
+def test_the_service_learns_the_librarys_model_bit_for_bit(learned, http, paper_model):
+    """Whole-learn determinism (issue 16): two learns with one seed, the service's (in its own worker
+    process, default budget) and the library's shared one (tests/conftest.py), are the same model."""
+    from planshift.learning.model import Model
+
+    srv, info = learned
+    sha = http.get(f"/v1/models/{info['model_id']}").json()["checksum"]
+    engine = db.make_engine(db.default_url(srv.data_dir))
+    with engine.begin() as c:
+        data = c.execute(sa.select(db.artifacts.c.data).where(db.artifacts.c.sha256 == sha)).scalar_one()
+    engine.dispose()
+    assert_same_learn(Model.from_bytes(data), paper_model)
 
 
 def _close_loop(http, plan_id, world, obs, max_steps=700):

@@ -21,8 +21,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import PAPER_LEARN_SEED, first_visits
-from planshift.learning import modelio
+from conftest import first_visits
 from planshift.learning.protocol import learn
 from planshift.planning.controller import rollout
 from planshift.world.scene import PAPER_SCENE, load_scene, parse_scene
@@ -94,22 +93,6 @@ def test_mode_keeping_meets_the_readme_lower_bound(paper_model):
     assert keep["steps"] >= 20  # a fraction of a real exploration, not of a handful of steps
     assert keep["fraction"] >= README_KEEPING_LOW, keep
     assert keep["kept"] / keep["steps"] == pytest.approx(keep["fraction"], abs=1e-4)
-
-
-def test_learning_is_deterministic(paper_model):
-    """A second learn with the same seed: every array bit for bit, every header value, timings aside."""
-    again = learn("paper", seed=PAPER_LEARN_SEED)
-    meta_a, arrays_a = modelio.split(paper_model.to_tree())
-    meta_b, arrays_b = modelio.split(again.to_tree())
-    assert meta_a.pop("timings").keys() == meta_b.pop("timings").keys()
-    assert meta_a == meta_b
-    assert sorted(arrays_a) == sorted(arrays_b)
-    for name, a in arrays_a.items():
-        b = arrays_b[name]
-        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
-    s_a, s_b = paper_model.summary(), again.summary()
-    s_a.pop("timings"), s_b.pop("timings")
-    assert s_a == s_b
 
 
 def test_permuted_noisy_observation_learns_and_plans_task3():
