@@ -171,11 +171,14 @@ def test_learn_from_a_babbling_log(tmp_path):
     assert r.returncode == 0, r.stderr
     only = cli("learn", "--log", log, "--quiet", "--out", tmp_path / "m.npz")
     assert only.returncode == 0, only.stderr
+    assert only.stderr == ""  # --quiet silences the progress (test_progress_is_on_stderr… shows it loud)
     s = json.loads(only.stdout)
     assert s["groups"][:2] == [[0, 1], [2]]  # the hand and the box, from the log alone
     assert s["steps"] == {"babble": 1500, "explore2": 0, "explore3": 0, "frontier": 0} and s["source"] == "log only"
-    explored = json.loads(cli("learn", "--log", log, "--scene", "paper", "--quiet",
-                              "--budget", json.dumps({"explore2_steps": 100, "explore3_steps": 100})).stdout)
+    explored = cli("learn", "--log", log, "--scene", "paper", "--quiet",
+                   "--budget", json.dumps({"explore2_steps": 100, "explore3_steps": 100}))
+    assert explored.stderr == ""
+    explored = json.loads(explored.stdout)
     assert explored["steps"] == {"babble": 1500, "explore2": 100, "explore3": 100, "frontier": 150}
     assert explored["source"] == "log + exploration"
     # the model learned from the log alone plans for the box
@@ -202,13 +205,12 @@ def test_log_format_round_trip_and_validation(tmp_path):
         Log.load(tmp_path / "b.npz")
 
 
-def test_progress_is_on_stderr_and_quiet_silences_it(tmp_path):
+def test_progress_is_on_stderr(tmp_path):
+    """(--quiet silencing it is asserted on the learns of test_learn_from_a_babbling_log.)"""
     budget = json.dumps({"babble_steps": 300, "explore2_steps": 0, "explore3_steps": 0})
     loud = cli("learn", "--budget", budget)
     assert loud.returncode == 0 and "learn: fit" in loud.stderr and "100%" in loud.stderr
     json.loads(loud.stdout)  # stdout stays pure JSON
-    quiet = cli("learn", "--budget", budget, "--quiet")
-    assert quiet.returncode == 0 and quiet.stderr == ""
 
 
 def test_progress_fractions_move_monotonically_inside_the_fits(paper_progress):

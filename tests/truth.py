@@ -28,17 +28,19 @@ class TrueReach:
         near = self.tree.query(p, k=self.starts)[1].reshape(len(p), self.starts)
         goal = np.repeat(p, self.starts, axis=0)
         th = self.thetas[near.ravel()].copy()
+        live = np.arange(len(th))  # rows still moving; a row that has stopped keeps its angles
         for _ in range(self.iters):
-            cum = np.cumsum(th, axis=1)
-            err = goal - forward(self.scene, th)
+            t = th[live]
+            cum = np.cumsum(t, axis=1)
+            err = goal[live] - forward(self.scene, t)
             sx, cx = self.links * np.sin(cum), self.links * np.cos(cum)
             j = np.stack([-np.cumsum(sx[:, ::-1], axis=1)[:, ::-1], np.cumsum(cx[:, ::-1], axis=1)[:, ::-1]], axis=1)
             jjt = j @ np.transpose(j, (0, 2, 1)) + 1e-4 * np.eye(2)
             step = np.einsum("nij,nj->ni", np.transpose(j, (0, 2, 1)), np.linalg.solve(jjt, err[:, :, None])[:, :, 0])
-            new = np.clip(th + step, self.lo, self.hi)
-            done = np.max(np.abs(new - th)) < 1e-12  # converged, or held by the limits: nothing changes after
-            th = new
-            if done:
+            new = np.clip(t + step, self.lo, self.hi)
+            th[live] = new
+            live = live[np.max(np.abs(new - t), axis=1) >= 1e-12]  # converged, or held by the limits
+            if not len(live):
                 break
         res = np.linalg.norm(goal - forward(self.scene, th), axis=1).reshape(len(p), self.starts)
         return res.min(axis=1)
