@@ -13,8 +13,6 @@ Real SQLite, the real paper model; the transactions are counted by SQLAlchemy's 
 from __future__ import annotations
 
 import os
-import subprocess
-from contextlib import contextmanager
 
 import pytest
 import sqlalchemy as sa
@@ -24,22 +22,14 @@ from service import store as st
 from service.core import Core
 from service.problems import ServiceError
 from service.settings import Settings
+from test_service_defects import tmpfs
+from test_service_preload import _scene, _stored_model as stored_model
 
 TARGET = {"0": 1.3, "1": 0.6}  # Task 1: the hand to [1.3, 0.6]
 
 
-def _scene():
-    from planshift.world.scene import load_scene
-
-    return load_scene("paper").model_dump()
-
-
 def _stored_model(store, data: bytes):
-    m, j = store.create_learning(scene=_scene(), scene_name="paper", seed=0, budget=None, runner="local",
-                                 max_running=4, max_queued=8)
-    store.job_started(j.id, None)
-    store.job_succeeded(j.id, data=data, summary={})
-    return store.get_model(m.id)
+    return stored_model(store, data)[0]
 
 
 @pytest.fixture(scope="module")
@@ -160,16 +150,3 @@ def _fill(mnt, leave: int):
                 break
             left -= min(left, 1 << 16)
     return filler
-
-
-@contextmanager
-def tmpfs(path, size: str):
-    """A small real file system mounted at ``path`` (needs root, as CI has)."""
-    path.mkdir(parents=True, exist_ok=True)
-    if os.geteuid() != 0:
-        pytest.fail("this test mounts a small tmpfs and needs root (CI runs as root)")
-    subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0755", "tmpfs", str(path)], check=True)
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
