@@ -12,6 +12,7 @@ import numpy as np
 
 from planshift.errors import InvalidInputError
 from planshift.boundary.svm.kernel import gaussian_kernel, kernel_expansion
+from planshift.boundary.svm.nystrom import NystroemMap, l2svm_path
 from planshift.boundary.svm.qp import LSVMSolution, solve_lsvm_dual
 from planshift.boundary.svm.working_set import (NEAR_FRACTION, WorkingSet, refine_working_set,
                                   select_working_set)
@@ -26,6 +27,12 @@ ROUNDS = 2              # refinement rounds after round 0
 EXTRA_ROUNDS = 3        # more while the set is exact but not yet certified
 SLACK = 0.1             # candidates: margin < 1 + SLACK under the previous F
 ANCHOR_FRACTION = 0.1   # share of the budget for anchors beyond the margin
+# Candidates of the first working set from the Nystroem margins (start="nystroem"):
+# margin < 1 + this.  0, not SLACK: the stand-in's margins are already a round
+# ahead of round 0's, and every extra point slows ADMM (paper learn, B_01 at
+# nu = 1000: 485 points took 4,575 iterations, 297 points 1,075; 0.1 -> 0 cut
+# the fit from 4.4 to 2.1 s; -0.2 took more rounds).
+NYSTROEM_SLACK = 0.0
 # Iteration cap of a refinement round (typical: 50-2500; see fit_dual_path).
 LENIENT_MAX_ITER = 5000
 # Round 0 only ranks points for round 1: it may stop at a looser KKT residual.
@@ -177,7 +184,8 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
                   bias_scale: float = 1.0, solver_options: dict | None = None,
                   rounds: int | None = None, slack: float | None = None,
                   near_fraction: float = NEAR_FRACTION,
-                  extra_rounds: int | None = None, final: bool = True) -> list[DualFit]:
+                  extra_rounds: int | None = None, final: bool = True,
+                  start: str = "nystroem") -> list[DualFit]:
     """Fit at one sigma and several nu (working-set rounds, warm starts).
 
     * ``n <= max_points`` (or ``max_points`` None): one QP on all points, the
@@ -220,6 +228,14 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
         Further rounds allowed while the working set holds every candidate
         but left-out points still violate their margin (default
         ``EXTRA_ROUNDS``; the search passes 0).
+    start : "nystroem" or "sample"
+        How the first working set is found.  "sample" (round 0 above); "nystroem"
+        (ours, issue 13): the low-rank primal of :mod:`planshift.boundary.svm.nystrom`
+        at the same (sigma, nu) gives every point's margin, the points with a
+        margin below 1 + ``slack`` are the first working set and w_k = nu c_k xi_k
+        its warm start -- then also when ``n <= max_points``, where the rounds'
+        certificate makes the answer the full QP's.  Measured: fewer ADMM
+        iterations and rounds (bench/README.md).
     final : bool
         False for fits that only rank (sigma, nu) in the search: every solve is
         provisional (KKT residual ``ROUND0_KKT_TOL``, no strict re-solve of the
@@ -251,7 +267,7 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
     rounds = ROUNDS if rounds is None else int(rounds)
     extra_rounds = EXTRA_ROUNDS if extra_rounds is None else int(extra_rounds)
     slack = SLACK if slack is None else float(slack)
-    if max_points is None or n <= max_points:
+    if max_points is None or (n <= max_points and start != "nystroem"):
         if not final:
             opts = {**opts, "kkt_tol": max(kkt_tol, ROUND0_KKT_TOL), "max_passes": 2, "strict": False}
         return _fit_all(S, d, c, sigma, nus, bias_scale, opts)
@@ -274,6 +290,10 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
     # subsampled, each round keeps those with the smallest keys, so successive
     # rounds keep the same points where they can and the rounds settle.
     key = rng.random(n)
+    cfg = _Rounds(S, d, c, sigma, max_points, key, bias_scale, opts, lenient, kkt_tol, rounds,
+                  extra_rounds, slack, near_fraction, final)
+    if start == "nystroem":
+        return _fit_from_nystroem(cfg, nus, rng)
     ws0 = select_working_set(S, d, sigma, max(min(ROUND0_SIZE, int(max_points) // 2), 10), rng)
     K0 = gaussian_kernel(S[ws0.index], S[ws0.index], sigma)
     out: list[DualFit] = []
@@ -283,56 +303,104 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
         sol = solve_lsvm_dual(K0, d[ws0.index], c[ws0.index] * ws0.multiplicity, nu,
                               bias_scale=bias_scale, initvals=init, **prov)
         w0_prev, nu_prev = sol.w, nu
-        ws, w, r = ws0, sol.w, 0
-        while True:
-            sup, coef, offset = _expansion(ws, d, w, bias_scale)
-            m = margins(S, d, S[sup], coef, sigma, offset)
-            outside = np.ones(n, bool)
-            outside[ws.index] = False
-            viol = np.maximum(0.0, 1.0 - m[outside])
-            n_viol = int(np.sum(viol > kkt_tol))
-            # Anchors stand for many points; the answer is the full QP's only if
-            # they are all inactive (then their weight is irrelevant, KKT of III.9).
-            wtol = _SUPPORT_RTOL * max(float(w.max()) if w.size else 0.0, np.finfo(float).tiny)
-            anchors_idle = ws.anchor is None or not np.any(w[ws.anchor] > wtol)
-            certified = bool(r >= 1 and ws.exact and anchors_idle and n_viol == 0)
-            good = r >= 1 and (sol.is_optimal(kkt_tol) or not final)
-            # While every candidate fits and only left-out violators stand between
-            # this round and a certificate, more rounds converge to the full QP
-            # (with few support vectors and large nu, two rounds often end a few
-            # dozen violators short, which cost 0.5-3 points of accuracy).
-            limit = rounds + (extra_rounds if ws.exact and n_viol > 0 else 0)
-            if good and (certified or r >= limit):
-                break
-            if r >= limit:  # the last round missed the tolerance: solve it strictly
-                Kw = gaussian_kernel(S[ws.index], S[ws.index], sigma)
-                sol = solve_lsvm_dual(Kw, d[ws.index], c[ws.index] * ws.multiplicity, nu,
-                                      bias_scale=bias_scale, initvals=w, **opts)
-                w = sol.w
-                continue  # sol now passes is_optimal (or solve raised)
-            budget = int(max_points)
-            ws_new = refine_working_set(m, d, budget, key, slack, ANCHOR_FRACTION, near_fraction)
-            if good and _settled(ws, ws_new):
-                break  # settled: the next QP would be (almost) the same one
-            while True:
-                Kw = gaussian_kernel(S[ws_new.index], S[ws_new.index], sigma)
-                sol = solve_lsvm_dual(Kw, d[ws_new.index], c[ws_new.index] * ws_new.multiplicity,
-                                      nu, bias_scale=bias_scale,
-                                      initvals=_transfer(ws, w, ws_new), **lenient)
-                # A stalled round (ADMM out of iterations: large nu on a large,
-                # importance-weighted set) gives an F that would pick a poor next
-                # set; retry it on half the points, which are better conditioned.
-                if sol.status == "solved" or budget // 2 < 2 * ROUND0_SIZE or ws_new.exact:
-                    break
-                budget //= 2
-                ws_new = refine_working_set(m, d, budget, key, slack, ANCHOR_FRACTION,
-                                            near_fraction)
-            ws, w = ws_new, sol.w
-            r += 1
-        out.append(DualFit(sup, coef, offset, sol, ws, w, rounds=r + 1,
-                           certified=certified, left_out_violating=n_viol,
-                           left_out_max_violation=float(viol.max()) if viol.size else 0.0))
+        out.append(_rounds(cfg, nu, ws0, sol, 0))
     return out
+
+
+@dataclass
+class _Rounds:
+    """What every working-set round of one fit shares."""
+
+    S: np.ndarray
+    d: np.ndarray
+    c: np.ndarray
+    sigma: float
+    max_points: int
+    key: np.ndarray
+    bias_scale: float
+    opts: dict
+    lenient: dict
+    kkt_tol: float
+    rounds: int
+    extra_rounds: int
+    slack: float
+    near_fraction: float
+    final: bool
+
+
+def _fit_from_nystroem(cfg: _Rounds, nus, rng) -> list[DualFit]:
+    """Working-set rounds started from the Nystroem primal's margins (see ``start``)."""
+    S, d, c = cfg.S, cfg.d, cfg.c
+    P = NystroemMap.fit(S, cfg.sigma, rng, bias_scale=cfg.bias_scale).features(S)
+    out = []
+    for nu, theta in zip(nus, l2svm_path(P, d, c, nus)):
+        m = d * (P @ theta)
+        ws = refine_working_set(m, d, int(cfg.max_points), cfg.key, NYSTROEM_SLACK, ANCHOR_FRACTION,
+                                cfg.near_fraction)
+        # the squared hinge's primal-dual relation, w_k = nu c_k xi_k (per kept point)
+        init = nu * c[ws.index] * ws.multiplicity * np.maximum(0.0, 1.0 - m[ws.index])
+        Kw = gaussian_kernel(S[ws.index], S[ws.index], cfg.sigma)
+        sol = solve_lsvm_dual(Kw, d[ws.index], c[ws.index] * ws.multiplicity, nu,
+                              bias_scale=cfg.bias_scale, initvals=init, **cfg.lenient)
+        out.append(_rounds(cfg, nu, ws, sol, 1))
+    return out
+
+
+def _rounds(cfg: _Rounds, nu: float, ws: WorkingSet, sol, r: int) -> DualFit:
+    """Refinement rounds from working set ``ws`` and its solve ``sol`` (round ``r``) to the answer."""
+    S, d, c, sigma, n = cfg.S, cfg.d, cfg.c, cfg.sigma, len(cfg.d)
+    bias_scale, kkt_tol, final, opts, lenient = cfg.bias_scale, cfg.kkt_tol, cfg.final, cfg.opts, cfg.lenient
+    rounds, extra_rounds, slack, key = cfg.rounds, cfg.extra_rounds, cfg.slack, cfg.key
+    near_fraction, max_points = cfg.near_fraction, cfg.max_points
+    w = sol.w
+    while True:
+        sup, coef, offset = _expansion(ws, d, w, bias_scale)
+        m = margins(S, d, S[sup], coef, sigma, offset)
+        outside = np.ones(n, bool)
+        outside[ws.index] = False
+        viol = np.maximum(0.0, 1.0 - m[outside])
+        n_viol = int(np.sum(viol > kkt_tol))
+        # Anchors stand for many points; the answer is the full QP's only if
+        # they are all inactive (then their weight is irrelevant, KKT of III.9).
+        wtol = _SUPPORT_RTOL * max(float(w.max()) if w.size else 0.0, np.finfo(float).tiny)
+        anchors_idle = ws.anchor is None or not np.any(w[ws.anchor] > wtol)
+        certified = bool(r >= 1 and ws.exact and anchors_idle and n_viol == 0)
+        good = r >= 1 and (sol.is_optimal(kkt_tol) or not final)
+        # While every candidate fits and only left-out violators stand between
+        # this round and a certificate, more rounds converge to the full QP
+        # (with few support vectors and large nu, two rounds often end a few
+        # dozen violators short, which cost 0.5-3 points of accuracy).
+        limit = rounds + (extra_rounds if ws.exact and n_viol > 0 else 0)
+        if good and (certified or r >= limit):
+            break
+        if r >= limit:  # the last round missed the tolerance: solve it strictly
+            Kw = gaussian_kernel(S[ws.index], S[ws.index], sigma)
+            sol = solve_lsvm_dual(Kw, d[ws.index], c[ws.index] * ws.multiplicity, nu,
+                                  bias_scale=bias_scale, initvals=w, **opts)
+            w = sol.w
+            continue  # sol now passes is_optimal (or solve raised)
+        budget = int(max_points)
+        ws_new = refine_working_set(m, d, budget, key, slack, ANCHOR_FRACTION, near_fraction)
+        if good and _settled(ws, ws_new):
+            break  # settled: the next QP would be (almost) the same one
+        while True:
+            Kw = gaussian_kernel(S[ws_new.index], S[ws_new.index], sigma)
+            sol = solve_lsvm_dual(Kw, d[ws_new.index], c[ws_new.index] * ws_new.multiplicity,
+                                  nu, bias_scale=bias_scale,
+                                  initvals=_transfer(ws, w, ws_new), **lenient)
+            # A stalled round (ADMM out of iterations: large nu on a large,
+            # importance-weighted set) gives an F that would pick a poor next
+            # set; retry it on half the points, which are better conditioned.
+            if sol.status == "solved" or budget // 2 < 2 * ROUND0_SIZE or ws_new.exact:
+                break
+            budget //= 2
+            ws_new = refine_working_set(m, d, budget, key, slack, ANCHOR_FRACTION,
+                                        near_fraction)
+        ws, w = ws_new, sol.w
+        r += 1
+    return DualFit(sup, coef, offset, sol, ws, w, rounds=r + 1,
+                   certified=certified, left_out_violating=n_viol,
+                   left_out_max_violation=float(viol.max()) if viol.size else 0.0)
 
 
 def margins(S: np.ndarray, d: np.ndarray, A: np.ndarray, coef: np.ndarray, sigma: float,

@@ -48,6 +48,7 @@ from planshift.boundary.svm.kernel import (FeatureScaler, kernel_expansion,
                                   kernel_expansion_gradient)
 from planshift.boundary.svm.qp import LSVMSolution
 from planshift.boundary.svm.selection import Selection, balanced_accuracy, select_hyperparameters
+from planshift.threads import serial_blas
 
 MODEL_FORMAT = "planshift.BoundarySVM"
 MODEL_VERSION = 1
@@ -142,6 +143,10 @@ class BoundarySVM:
         OSQP iteration limit per call.
     polish : bool
         OSQP polishing.
+    search : "nystroem" or "exact"
+        How the (sigma, nu) grid is ranked (:mod:`planshift.boundary.svm.selection`):
+        by the low-rank primal of :mod:`planshift.boundary.svm.nystrom` (default) or
+        by working-set OSQP fits.  The final fit is the OSQP dual either way.
     random_state : int
         Seed of the numpy Generator used for the split and the subsampling.
 
@@ -184,7 +189,7 @@ class BoundarySVM:
                  near_fraction=0.5, scaling="isotropic", bias_scale=1.0, cv_folds=1,
                  validation_fraction=0.25,
                  sigma_grid=None, nu_grid=None, tol=1e-4, kkt_tol=1e-3, max_iter=10000,
-                 polish=True, random_state=0):
+                 polish=True, search="nystroem", random_state=0):
         self.sigma = sigma
         self.nu = nu
         self.class_weight = class_weight
@@ -200,6 +205,7 @@ class BoundarySVM:
         self.kkt_tol = kkt_tol
         self.max_iter = max_iter
         self.polish = polish
+        self.search = search
         self.random_state = random_state
 
     # ------------------------------------------------------------------ params
@@ -250,6 +256,7 @@ class BoundarySVM:
                 "max_iter": int(self.max_iter), "polish": bool(self.polish)}
 
     # --------------------------------------------------------------------- fit
+    @serial_blas
     def fit(self, X, d, *, progress=None) -> "BoundarySVM":
         """Learn F from B_ij.
 
@@ -297,7 +304,7 @@ class BoundarySVM:
             nu_grid=self.nu_grid, class_weight=self.class_weight, cv_folds=int(self.cv_folds),
             validation_fraction=float(self.validation_fraction), max_points=max_points,
             bias_scale=float(self.bias_scale), solver_options=self._solver_options(), rng=rng,
-            near_fraction=float(self.near_fraction), progress=progress)
+            near_fraction=float(self.near_fraction), progress=progress, search=self.search)
         c = class_weights(y, self.class_weight)
         fit = fit_dual_path(S, y, c, selection.sigma, [selection.nu], max_points=max_points,
                             rng=rng, bias_scale=float(self.bias_scale),

@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planshift.errors import SolverError
+from planshift.errors import InvalidInputError, SolverError
 from planshift.boundary.svm.core import class_weights, fit_dual_path, margins
+from planshift.boundary.svm.nystrom import NystroemMap, l2svm_path
 from planshift.boundary.svm.working_set import NEAR_FRACTION
 
 SIGMA_GRID = (0.25, 0.35, 0.5, 0.7, 1.0, 1.4)
@@ -36,6 +37,12 @@ DEFAULT_NU = 100.0
 # than the final fit (which uses planshift.boundary.svm.core.ROUNDS and max_points).
 SEARCH_ROUNDS = 1
 SEARCH_MAX_POINTS = 400
+# How the grid is ranked: "nystroem" (default; ours, issue 13) scores each
+# (sigma, nu) with the low-rank primal of planshift.boundary.svm.nystrom -- the
+# same loss and regulariser as the QP -- and "exact" with working-set OSQP fits.
+# Measured (bench/README.md): the same or a better choice on the paper and
+# learned boundaries at a tenth of the cost.
+SEARCHES = ("nystroem", "exact")
 # One-standard-error rule (the smoothest model within one SE of the best):
 # measured both better and worse than plain best-score on our data sets, so off.
 ONE_SE_RULE = False
@@ -115,7 +122,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
                            cv_folds: int = 1, validation_fraction: float = 0.25,
                            max_points=None, bias_scale: float = 1.0, solver_options=None,
                            rng: np.random.Generator,
-                           near_fraction: float = NEAR_FRACTION, progress=None) -> Selection:
+                           near_fraction: float = NEAR_FRACTION, progress=None,
+                           search: str = "nystroem") -> Selection:
     """Pick (sigma, nu) by held-out balanced accuracy (see the module docstring).
 
     With ``cv_folds`` = 1 (default) one stratified ``validation_fraction``
@@ -137,6 +145,7 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
     validation_fraction : float in (0, 1), for ``cv_folds`` = 1
     max_points, bias_scale, solver_options, near_fraction : as for the final fit
     rng : numpy Generator
+    search : "nystroem" or "exact" (see ``SEARCHES``)
     progress : callable(fraction) or None; told after each fold of each sigma, where the final fit (one more
         "sigma") is the rest
 
@@ -157,6 +166,8 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
     >>> sel.method, sel.sigma in (0.5, 1.0)
     ('validation', True)
     """
+    if search not in SEARCHES:
+        raise InvalidInputError(f"search must be one of {SEARCHES}, got {search!r}")
     if sigma is not None and nu is not None:
         return Selection(float(sigma), float(nu), "fixed")
     sigmas = [float(sigma)] if sigma is not None else [float(s) for s in (sigma_grid or SIGMA_GRID)]
@@ -187,11 +198,23 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
         try:
             for f in range(k if k > 1 else 1):
                 tr, va = fold != f, fold == f
+                if search == "nystroem":
+                    # the same seed per fold for every sigma: the landmarks do not move
+                    nmap = NystroemMap.fit(S[tr], s, np.random.default_rng(seed + f),
+                                           bias_scale=bias_scale)
+                    P = nmap.features(S[tr])
+                    Pva = nmap.features(S[va])
+                    for j, th in enumerate(l2svm_path(P, d[tr], class_weights(d[tr], class_weight), nus)):
+                        oof[j, va] = d[va] * (Pva @ th)
+                        n_sup[j] += int(np.sum(d[tr] * (P @ th) < 1.0))
+                    if progress is not None:
+                        progress((i_s + (f + 1) / max(k, 1)) / (len(sigmas) + 1))
+                    continue
                 fits = fit_dual_path(S[tr], d[tr], class_weights(d[tr], class_weight), s, nus,
                                      max_points=search_points, rng=np.random.default_rng(seed + f),
                                      bias_scale=bias_scale, solver_options=solver_options,
                                      rounds=SEARCH_ROUNDS, near_fraction=near_fraction,
-                                     extra_rounds=0, final=False)
+                                     extra_rounds=0, final=False, start="sample")
                 for j, fit in enumerate(fits):
                     oof[j, va] = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
                     n_sup[j] += len(fit.support)
