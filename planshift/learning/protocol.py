@@ -40,6 +40,7 @@ from planshift.boundary.svm.estimator import BoundarySVM
 from planshift.boundary.svm.selection import NU_GRID, SIGMA_GRID
 from planshift.world.simulator import World
 from planshift.learning.budget import MAX_STEPS, MIN_BABBLE_STEPS, Budget  # noqa: F401  (re-exported)
+from planshift.threads import serial_blas
 
 # Working-set cap of the boundary SVMs fitted during learning (see _fit).
 LEARN_MAX_POINTS = 1000
@@ -75,6 +76,7 @@ class _Progress:
         return within
 
 
+@serial_blas
 def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget=None,
           progress: Callable[[str, float], None] | None = None, settings: Settings | None = None,
           log=None, explore: bool = True) -> Model:

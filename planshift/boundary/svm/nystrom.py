@@ -32,9 +32,9 @@ import numpy as np
 
 from planshift.boundary.svm.kernel import gaussian_kernel
 
-# Landmarks of the Nystroem map.  150 was measured (bench/README.md) to rank the
-# grid as the exact fits do on the paper and learned boundaries; the map costs
-# O(n m) per Newton step and O(m^3) once per sigma.
+# Landmarks of the Nystroem map.  100 and 150 were measured (bench/README.md) to
+# choose as the exact search does (or better) on the paper and learned boundaries;
+# the Newton updates cost O(m^2) per point entering or leaving the margin, so 100.
 LANDMARKS = 100
 # Eigenvalues of K(L, L) below this share of the largest are dropped (they
 # only amplify round-off in Lambda^(-1/2)).
