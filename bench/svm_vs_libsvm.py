@@ -247,15 +247,19 @@ def main(argv=None) -> None:
         learn_cfg = {"max_points": 1000, "near_fraction": 0.0}
         _, X, d, Xt, dt = load_dataset("paper")
         print(json.dumps(run_fixed_cpu("paper", args.repeats)), flush=True)
+        # ours_learn_exact: the working-set OSQP ranking the Nystroem one replaced (same run)
+        exact_cfg = {**learn_cfg, "search": "exact"}
         print(json.dumps(run_search("paper", X, d, Xt, dt, args.repeats,
-                                    {"ours_default": {}, "ours_learn": learn_cfg})), flush=True)
+                                    {"ours_default": {}, "ours_learn": learn_cfg,
+                                     "ours_learn_exact": exact_cfg})), flush=True)
         for label, X, d in learned_boundaries(args.learn_seed):
             tr, te = stratified_split(d, 0.3, np.random.default_rng(12))
             if min(np.sum(d[tr] == -1), np.sum(d[te] == -1)) < 5:
                 print(json.dumps({"dataset": label, "n": int(len(d)), "skipped": "too few mode-j points"}))
                 continue
             print(json.dumps(run_search(label, X[tr], d[tr], X[te], d[te], args.repeats,
-                                        {"ours_learn": learn_cfg})), flush=True)
+                                        {"ours_learn": learn_cfg, "ours_learn_exact": exact_cfg})),
+                  flush=True)
         return
     if args.grid:
         for name in args.datasets.split(","):

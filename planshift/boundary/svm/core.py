@@ -33,6 +33,7 @@ ANCHOR_FRACTION = 0.1   # share of the budget for anchors beyond the margin
 # nu = 1000: 485 points took 4,575 iterations, 297 points 1,075; 0.1 -> 0 cut
 # the fit from 4.4 to 2.1 s; -0.2 took more rounds).
 NYSTROEM_SLACK = 0.0
+NU_LADDER = 3  # decades of nu the stand-in climbs before the first nu of a fit
 # Iteration cap of a refinement round (typical: 50-2500; see fit_dual_path).
 LENIENT_MAX_ITER = 5000
 # Round 0 only ranks points for round 1: it may stop at a looser KKT residual.
@@ -332,8 +333,13 @@ def _fit_from_nystroem(cfg: _Rounds, nus, rng) -> list[DualFit]:
     """Working-set rounds started from the Nystroem primal's margins (see ``start``)."""
     S, d, c = cfg.S, cfg.d, cfg.c
     P = NystroemMap.fit(S, cfg.sigma, rng, bias_scale=cfg.bias_scale).features(S)
+    # Newton from theta = 0 starts with every point inside the margin; at a large nu
+    # it then takes many steps (38 at nu = 1000 on the paper data) -- a path up
+    # by decades takes fewer in all (26), so a fit at one nu climbs to it.
+    ladder = [nus[0] / 10.0**k for k in range(NU_LADDER, 0, -1)]
+    thetas = l2svm_path(P, d, c, ladder + list(nus))[len(ladder):]
     out = []
-    for nu, theta in zip(nus, l2svm_path(P, d, c, nus)):
+    for nu, theta in zip(nus, thetas):
         m = d * (P @ theta)
         ws = refine_working_set(m, d, int(cfg.max_points), cfg.key, NYSTROEM_SLACK, ANCHOR_FRACTION,
                                 cfg.near_fraction)
