@@ -4,8 +4,8 @@ For every seed K in ``--seeds`` and every noise level in ``--noise`` this learns
 with ``--permute K --noise SIGMA`` (what ``planshift learn --scene paper --seed K --permute K
 --noise SIGMA`` does) and prints one JSON line: ``ok``, the error class and message when the learn
 raised, ``cpu_s`` beside ``wall_s``, and per boundary which OSQP fallback, if any, gave the final
-SVM fit (``fallbacks``; see ``planshift.boundary.svm.qp.solve_lsvm_dual``).  A last line counts
-the failures.  ``--budget JSON`` (e.g. '{"babble_steps": 20000}') and ``--no-permute`` cover the
+SVM fit (``fallbacks``; see ``planshift.boundary.svm.qp.solve_lsvm_dual``) and the boundaries
+skipped because their SVM did not converge (``skipped_boundaries``).  A last line counts both.  ``--budget JSON`` (e.g. '{"babble_steps": 20000}') and ``--no-permute`` cover the
 large-budget check of the same issue.
 
     python bench/learn_robustness.py --seeds 0-19 --noise 0.001,0.003
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", default=None, help="JSON object of steps per phase")
     args = ap.parse_args(argv)
     budget = json.loads(args.budget) if args.budget else None
-    fails = runs = 0
+    fails = runs = skipped = 0
     for noise in [float(v) for v in args.noise.split(",")]:
         for seed in parse_seeds(args.seeds):
             row = {"seed": seed, "noise": noise, "permute": None if args.no_permute else seed, "budget": budget}
@@ -54,6 +54,9 @@ def main(argv=None) -> int:
                 row["fallbacks"] = {f"{k[0]}-{k[1]}": getattr(b.svm.status_, "fallback", "")
                                     for k, b in model.boundaries.items()}
                 row["groups"] = len(model.groups)
+                # a boundary whose SVM did not converge is skipped, not raised: count it too
+                row["skipped_boundaries"] = dict(model.stats.get("defects", {}).get("boundaries", {}))
+                skipped += bool(row["skipped_boundaries"])
             except Exception as exc:  # noqa: BLE001  (counting every failure is the point)
                 row.update(ok=False, error=type(exc).__name__, message=str(exc)[:300])
                 fails += 1
@@ -61,7 +64,7 @@ def main(argv=None) -> int:
             row["cpu_s"] = round(time.process_time() - c0, 3)
             row["wall_s"] = round(time.perf_counter() - t0, 3)
             print(json.dumps(row), flush=True)
-    print(json.dumps({"runs": runs, "failed": fails}), flush=True)
+    print(json.dumps({"runs": runs, "failed": fails, "with_skipped_boundary": skipped}), flush=True)
     return 0
 
 
