@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planshift.planning.approach import object_polygon, obstacles, route, staging_point
+from planshift.planning.approach import _has_contacts, object_polygon, obstacles, route, staging_point
 from planshift.errors import PlanshiftError
 from planshift.mapping.chain import ChainMotion
 
@@ -31,6 +31,7 @@ STAGING = 0.05  # distance of the staging point outside the via point, along the
 APPROACH_STEP = 0.035
 PUSH_STEP = 0.025
 LATERAL = 0.06  # sideways jitter of an exploratory contact along the face
+TOUCH_TRAVEL = 0.12  # how far the hand moves into a face before the approach is given up
 
 
 class Explorer:
@@ -79,18 +80,25 @@ class Explorer:
         return self.world.reset(options={"posture": p, "objects": qs})
 
     # -- what to do ------------------------------------------------------------------------
-    def _choose(self, y, deepest: bool):
-        """A boundary point of the first link (hand → first object) to approach."""
+    def _choose(self, y, deepest: bool, tip: int | None = None, want: float | None = None):
+        """A boundary point of the first link (hand → first object) to approach.
+
+        ``tip`` and ``want`` fix the group pushed and the push direction (the frontier's
+        pushes of a face never pushed, :mod:`planshift.learning.frontier`); else both are chosen here.
+        """
         m = self.model
         firsts = [h for h in m.pushed_by(0) if m.boundary_between(0, h) is not None and m.map_between(0, h) is not None]
+        if tip is not None:
+            firsts = [h for h in firsts if h == tip]
         if not firsts:
             return None
         h = firsts[self.rng.integers(len(firsts))]
         b = m.boundary_between(0, h)
         try:
-            lab, parts = b.parts_near(y[b.pushed_cols])
+            b.parts_near(y[b.pushed_cols])
         except PlanshiftError:
-            return None
+            if tip is None:  # mode keeping needs the curves; a frontier push of a face goes by the contacts
+                return None
         # aim where pushes were observed (every contact, moved to the object's position);
         # the push direction and the outward normal come from the observed push
         gmap = m.map_between(0, h)
@@ -106,7 +114,8 @@ class Explorer:
         # started moving a further object; step 5 pushes toward where the next object was
         # seen to start moving, so the deeper mode is explored as far as the arm reaches.
         toward = self._toward_next(h, y) if deepest else 0.0
-        want = toward or (1.0 if (self._episode + self._flips) % 2 == 0 else -1.0)
+        if want is None:
+            want = toward or (1.0 if (self._episode + self._flips) % 2 == 0 else -1.0)
         idx = np.flatnonzero((signs == want) & (straight > 0.9))
         if not len(idx):
             idx = np.flatnonzero(signs == want)
@@ -115,7 +124,12 @@ class Explorer:
             idx = np.arange(len(seen))
         i = int(idx[self.rng.integers(len(idx))])
         p, sign = seen[i], float(signs[i]) or 1.0
-        if unseen_face:
+        polys = None
+        if unseen_face and tip is not None:
+            p, sign, poly, depth = self._far_face(b, y, seen, p, sign)
+            polys = [object_polygon(m, m.boundary_between(0, q), y) for q in m.pushed_by(0)
+                     if q != h and _has_contacts(m, q)] + [poly]
+        elif unseen_face:
             # never pushed this way: try the face opposite the seen one, where the object's
             # extent (how far behind the seen face the hand moved freely) puts it
             follow = gmap.follow_[:, 0] / np.linalg.norm(gmap.follow_[:, 0])
@@ -125,9 +139,47 @@ class Explorer:
         if len(p) == 2:  # try new contacts beside the known ones: heights become diverse
             p = p + self.rng.uniform(-LATERAL, LATERAL) * np.array([-n[1], n[0]])
         hand = y[m.groups[0]]
-        ways = route(m, hand, staging_point(m, b, y, p, n, STAGING), obstacles(m, y))
+        ways = route(m, hand, staging_point(m, b, y, p, n, STAGING), polys if polys is not None else obstacles(m, y))
         return {"tip": h, "stage": "pre", "point": p, "normal": n, "boundary": b, "sign": sign,
-                "deepest": deepest, "lost": 0, "stall": 0, "ways": ways, "best": np.inf, "since": 0}
+                "deepest": deepest, "lost": 0, "stall": 0, "ways": ways, "best": np.inf, "since": 0,
+                # the far face was put at the nearest free observation past it: the touch may go that far back
+                "max_travel": max(TOUCH_TRAVEL, depth) if polys is not None else TOUCH_TRAVEL}
+
+    def _far_face(self, b, y, seen, p, sign):
+        """The contact ``p`` moved to the face never pushed, and the push direction there.
+
+        Along the object's line of motion (the mapping's follow direction), over the middle of
+        the seen face, the hand-alone observations (moved with the object) behind that face
+        are of two kinds: the hand resting against it without moving it (a few millimetres
+        behind, within the noise), and the hand past the far face.  Nothing lies between —
+        the object is there — so the far face is the upper end of the largest gap among them.
+        (:func:`planshift.planning.approach.object_polygon`'s nearest 5 % falls among the
+        first kind for a deep object seen in few pushes: 0.012 against a disc 0.16 wide,
+        family scene 7.)
+        """
+        m = self.model
+        follow = np.asarray(m.map_between(b.pusher, b.pushed).follow_, float)[:, 0]
+        ax = follow / (np.linalg.norm(follow) + 1e-12)
+        lat = np.array([-ax[1], ax[0]])
+        own = np.sign(b.contact_dv[:, 0]) == sign
+        face = float(np.median(seen[own] @ ax))
+        c_lo, c_hi = np.percentile(seen[own] @ lat, [25, 75])
+        low = m.discovery.mode_data(b.lower)["y"]
+        free = low[:, b.pusher_cols] + np.outer(y[b.pushed_cols][0] - low[:, b.pushed_cols[0]], follow)
+        behind = sign * (free @ ax - face)
+        v = np.sort(behind[(free @ lat >= c_lo) & (free @ lat <= c_hi) & (behind >= 0.0)])
+        if len(v) >= 2:
+            depth = float(v[int(np.argmax(np.diff(v))) + 1])
+        else:
+            depth = float(np.ptp(object_polygon(m, b, y) @ ax))
+        # the object for the route round it: between the faces, and across as far as the seen
+        # contacts spread or, for a round one, half its depth (conservative: the route goes wider)
+        mid_l = float(np.median(seen @ lat))
+        half = max(0.5 * float(np.ptp(seen @ lat)), 0.5 * depth)
+        a0, a1 = sorted((face, face + sign * depth))
+        l0, l1 = mid_l - half, mid_l + half
+        poly = np.array([a0 * ax + l0 * lat, a1 * ax + l0 * lat, a1 * ax + l1 * lat, a0 * ax + l1 * lat])
+        return p + sign * depth * ax, -sign, poly, depth
 
     def _act(self, plan, obs):
         m, st = self.model, self.model.settings
@@ -192,7 +244,7 @@ class Explorer:
             if mode == tip_mode:
                 plan["stage"] = "push"
             plan["travel"] = plan.get("travel", 0.0) + float(np.linalg.norm(hand - prev.y[m.groups[0]]))
-            return None if plan["travel"] > 0.12 or plan["stall"] > 5 else plan
+            return None if plan["travel"] > plan.get("max_travel", TOUCH_TRAVEL) or plan["stall"] > 5 else plan
         # pushing: deeper mode reached → explore there; mode lost for a while → approach again
         deeper = [h for h in m.pushed_by(plan["tip"]) if self._mode(plan["tip"], h) is not None and mode == self._mode(plan["tip"], h)]
         if not plan["deepest"] and mode is not None and tip_mode is not None and mode != tip_mode and \

@@ -105,16 +105,21 @@ class FrontierExplorer:
                 extreme = observed_extreme(m, g, sign)
                 if extreme is None:
                     continue
-                p = None
+                p, unexplored = None, False
                 for ahead in AHEAD:
                     target = {m.groups[g][0]: extreme + sign * ahead}
                     try:
                         p = plan(m, observation=obs.y, joints=obs.theta, target=target)
                         break
-                    except (UnreachableTargetError, PlanshiftError):
+                    except UnreachableTargetError as exc:
+                        unexplored = unexplored or exc.kind == "unexplored"
+                    except PlanshiftError:
                         continue
                 if p is None:
-                    self.log.append({"group": g, "sign": sign, "extreme": extreme, "planned": False})
+                    face = self._face_push(g, sign, steps_per_push) if unexplored else None
+                    pushes += int(bool(face))
+                    self.log.append({"group": g, "sign": sign, "extreme": extreme, "planned": False,
+                                     **({"face_steps": face} if face is not None else {})})
                     continue
                 pushes += 1
                 ctl = Controller(m, p, max_steps=steps_per_push, speed=SPEED)
@@ -139,6 +144,42 @@ class FrontierExplorer:
                                  "reason": None if done else r.get("reason"), "stop": blocked >= BLOCKED_STEPS})
         report(1.0)
         return {"pushes": pushes, "reached": reached, "stops": len(self.stops)}
+
+    def _face_push(self, g: int, sign: float, steps: int) -> int | None:
+        """Push group g way ``sign`` with the hand on the face it never pushed; the steps pushed.
+
+        The planner refuses a direction no observed contact pushes (it has no via point), and
+        the exploration of steps 3 and 5 pushes a first object from behind only where its
+        alternating episodes happened to get the hand there; a deeper object (pushed through
+        the chain, always away from the hand) is never pushed back.  So, where the hand has a
+        boundary with g, the hand goes round to the far face (:meth:`Explorer._choose`'s
+        unseen face: the object's extent behind the seen one) and pushes from there, with
+        mode keeping, within the same step budget as a planned push — a new episode each
+        time the approach is dropped.  ``None`` when the hand has no boundary with g.
+        """
+        from planshift.learning.explore import Explorer
+
+        m = self.model
+        if g not in m.pushed_by(0) or m.boundary_between(0, g) is None or m.map_between(0, g) is None:
+            return None
+        ex = Explorer(self.world, m, self.disc, self.rng)
+        ex._episode = ex._flips = 0
+        scene = self.world.scene
+        t = pushed = 0
+        while t < steps:
+            obs = self._reset()
+            plan = ex._choose(obs.y, False, tip=g, want=sign)
+            if plan is None:
+                break  # no route, or no contact of g to start from: nothing to try
+            while plan is not None and t < steps:
+                dtheta, intended = ex._act(plan, obs)
+                prev = obs
+                obs = self.world.step(np.clip(dtheta, -scene.max_joint_step, scene.max_joint_step))
+                mode = self.disc.observe(obs.y, theta=obs.theta)
+                t += 1
+                pushed += int(intended is not None and mode in intended)
+                plan = ex._update(plan, prev, obs, mode)
+        return pushed
 
     def _reset(self):
         s = self.world.scene

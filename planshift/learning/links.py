@@ -16,6 +16,15 @@ A set against the chain is a *direct link* q → h when
 * it was seen in at least ``MIN_STEPS`` steps, and in those steps p stayed still: its
   median step is under ``STILL`` of h's.
 
+The discovery can also attach h one link too low: under noise, or when the hand brushed h
+first, h's pusher p comes before q on the chain, and the chain's own push q → h is then a
+set that holds p.  Such a set {chain of q} ∪ {h} is a *through link* q → h when it was seen
+in ``MIN_STEPS`` steps, q moved with h (its median step at least ``STILL`` of h's: it
+pushed h on), and q's own mode was seen at least as often as h's — the mode a push q → h
+starts from, where the reverse h → q would start from h's (seen 3 times against 154 in
+family scene 25, whose every box and disc target was refused for want of the box's
+boundary with the disc in the discovery's chain hand → box).
+
 Every other set against the chain (an object moving while the hand was still, …) is
 noise: the transition tracker skips it, and no boundary or mapping is fitted to it.  A
 direct link gets its own motion mapping and boundary (:func:`planshift.learning.protocol._fit`),
@@ -43,24 +52,34 @@ def direct_links(discovery) -> list[tuple[int, int, int]]:
     pushers = discovery.pushers_
     groups = discovery.groups_
     out = []
+    counts = discovery.mode_counts_
     for mode, gs in enumerate(discovery.mode_groups_):
         s = set(gs)
         for h in gs:
             p = pushers[h]
-            if p is None or p in s:
+            if p is None:
                 continue
             rest = s - {h}
             if not rest:
                 continue
             q = max(rest, key=lambda g: (len(primary_chain(pushers, g)), g))
-            if set(primary_chain(pushers, q)) != rest:
+            if set(primary_chain(pushers, q)) != rest or (p in s and p == q):
                 continue
             data = discovery.mode_data(mode)
             if len(data["y"]) < MIN_STEPS:
                 continue
             step = data["y"] - data["y_prev"]
-            dh = np.linalg.norm(step[:, groups[h]], axis=1)
-            dp = np.linalg.norm(step[:, groups[p]], axis=1)
-            if float(np.median(dp)) < STILL * float(np.median(dh)):
+            dh = float(np.median(np.linalg.norm(step[:, groups[h]], axis=1)))
+            if p not in s:  # a direct push: p, bypassed, stayed still
+                if float(np.median(np.linalg.norm(step[:, groups[p]], axis=1))) < STILL * dh:
+                    out.append((int(q), int(h), int(mode)))
+                continue
+            # a through link: q pushed h on, from q's own mode (seen at least as often as h's)
+            own_q = discovery.mode_of_groups(primary_chain(pushers, q))
+            own_h = discovery.mode_of_groups(primary_chain(pushers, h))
+            n_q = counts[own_q] if own_q is not None else 0
+            n_h = counts[own_h] if own_h is not None else 0
+            if n_q >= MIN_STEPS and n_q >= n_h and \
+                    float(np.median(np.linalg.norm(step[:, groups[q]], axis=1))) >= STILL * dh:
                 out.append((int(q), int(h), int(mode)))
     return out

@@ -189,7 +189,7 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
         within = bar.start(5)
         fx = FrontierExplorer(world, model, disc, rng)
         frontier = fx.run(budget.frontier_steps, progress=lambda f: within(0.9 * f))
-        model = _fit(scene, seed, settings, disc, model, refit_boundaries="new",
+        model = _fit(scene, seed, settings, disc, model, refit_boundaries="new+directions",
                      progress=lambda f: within(0.9 + 0.09 * f))
         model.reach = _reach(model)
         model.reach.add_stops(fx.stops)
@@ -302,8 +302,9 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
             links[(p, h)] = gm
         else:
             maps[h] = gm
-        if not refit_boundaries or (refit_boundaries == "new" and (p, h) in boundaries):
-            continue  # step 5 only adds boundaries first seen there (e.g. box–disc)
+        if not refit_boundaries or (refit_boundaries in ("new", "new+directions") and (p, h) in boundaries and not (
+                refit_boundaries == "new+directions" and _new_direction(boundaries[(p, h)], data, ups, groups[h]))):
+            continue  # step 5 only adds boundaries first seen there (e.g. box–disc); step 6 also those pushed a new way
         lows = np.isin(lab, [lo for lo, _ in ctx])
         sel = lows | ups
         d = np.where(lows[sel], 1, -1)
@@ -336,6 +337,26 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
     return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps, links=links,
                  boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}),
                  stats={"defects": {"boundaries": failed}} if failed else {})
+
+
+NEW_FACE = 5  # contacts of a push direction that make it new to a boundary fitted with fewer than MIN_FACE
+
+
+def _new_direction(b: Boundary, data: dict, ups: np.ndarray, pushed_cols) -> bool:
+    """Whether the data now push the pushed group a way boundary ``b`` had (almost) no contact for.
+
+    Step 6 pushes objects from the face never pushed (:mod:`planshift.learning.frontier`):
+    the planner's via points come from the boundary's contacts, so a boundary fitted before
+    is refitted when a direction it held fewer than ``MIN_FACE`` contacts of now has
+    ``NEW_FACE``; the others keep their fit (the refit is most of a step's cost).
+    """
+    from planshift.planning.planner import MIN_FACE
+
+    if b.contact_dv is None:
+        return True
+    now = np.sign(data["y"][ups][:, pushed_cols[0]] - data["y_prev"][ups][:, pushed_cols[0]])
+    before = np.sign(b.contact_dv[:, 0])
+    return any(np.count_nonzero(before == s) < MIN_FACE and np.count_nonzero(now == s) >= NEW_FACE for s in (1.0, -1.0))
 
 
 def _near(grid, value) -> list[float]:
