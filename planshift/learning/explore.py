@@ -241,10 +241,13 @@ class Explorer:
             return None if plan["since"] > 8 or mode not in (None, m.tip_mode(0)) else plan
         tip_mode = self._mode(plan["tip"])
         if plan["stage"] == "touch":
-            if mode == tip_mode:
+            # a face push: the slow touch can move the object with the hand's own step under the
+            # noise threshold (the object seen moving alone): that is contact too — push on
+            if mode == tip_mode or (plan["max_travel"] > TOUCH_TRAVEL and mode is not None
+                                    and plan["tip"] in self.disc.mode_groups_[mode]):
                 plan["stage"] = "push"
             plan["travel"] = plan.get("travel", 0.0) + float(np.linalg.norm(hand - prev.y[m.groups[0]]))
-            return None if plan["travel"] > plan.get("max_travel", TOUCH_TRAVEL) or plan["stall"] > 5 else plan
+            return None if plan["travel"] > plan["max_travel"] or plan["stall"] > 5 else plan
         # pushing: deeper mode reached → explore there; mode lost for a while → approach again
         deeper = [h for h in m.pushed_by(plan["tip"]) if self._mode(plan["tip"], h) is not None and mode == self._mode(plan["tip"], h)]
         if not plan["deepest"] and mode is not None and tip_mode is not None and mode != tip_mode and \
