@@ -200,6 +200,11 @@ class Explorer:
         if plan.get("anchor") is None:
             plan["anchor"] = {0: (hand.copy(), y[m.groups[tip]].copy())}
         mag = PUSH_STEP * self.rng.uniform(0.7, 1.0)
+        if plan["max_travel"] > TOUCH_TRAVEL:
+            # a face push (frontier): each step must move the object past the noise threshold,
+            # or the discovery labels it hand-alone and the new face's contacts are lost
+            # (σ = 0.002: threshold 0.018, while a 0.025 command moved a disc 0.017)
+            mag = max(mag, 2.0 * float(np.max(self.disc.thresholds_[m.groups[tip]])))
         dy = plan["sign"] * mag * np.ones(len(m.groups[tip]))
         allow = frozenset(m.pushed_by(tip)) if plan["deepest"] else frozenset()
         r = self.motion.step(y, th, tip, dy, allow_touch=allow, anchors=plan["anchor"], chain=[0, tip])
@@ -261,6 +266,15 @@ class Explorer:
             # the disc, so the poorly-known disc → box mapping is not needed yet
             plan["lost"] = 0
             return plan
+        if plan["max_travel"] > TOUCH_TRAVEL:
+            # a face push is kept while the object goes on moving the new way, whatever the
+            # labels of single steps (near the noise threshold they flicker between modes)
+            track = plan.setdefault("track", [])
+            track.append(float(obs.y[m.groups[plan["tip"]][0]]))
+            thr = float(np.max(self.disc.thresholds_[m.groups[plan["tip"]]]))
+            if len(track) > 3 and plan["sign"] * (track[-1] - track[-4]) > 2.0 * thr:
+                plan["lost"] = 0
+                return plan
         if mode != tip_mode and not (mode is not None and mode in [self._mode(plan["tip"], h) for h in m.pushed_by(plan["tip"])]):
             plan["lost"] += 1
             if plan["lost"] >= 3:
