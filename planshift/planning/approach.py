@@ -64,13 +64,24 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
     f_along, f_across = free @ ax, free @ lat
     lo_l, hi_l = np.percentile(across, [1, 99])
     faces = {s: float(np.median(along[sign == s])) for s in (1.0, -1.0) if np.count_nonzero(sign == s)}
+    # a face's spread: its contacts' 10-90 % range along the axis (pushes are labelled a step or two
+    # late, so contacts scatter a little inside the object)
+    spread = {s: max(0.01, float(np.subtract(*np.percentile(along[sign == s], [90, 10])))) for s in faces}
+    if len(faces) == 2 and faces[-1.0] - faces[1.0] <= max(spread.values()):
+        # the "−" face (pushed from the high side) at or below the "+" face is no face: a few
+        # spurious push labels under noise; the face with more contacts is the object's
+        weak = min(faces, key=lambda v: np.count_nonzero(sign == v))
+        del faces[weak]
     if len(faces) == 2:
         lo_a, hi_a = faces[1.0], faces[-1.0]  # "+" pushes from the low side, "−" from the high side
     else:
         (s, face), = faces.items()
         c_lo, c_hi = np.percentile(across[sign == s], [25, 75])  # the face's middle, not its edges
         behind = s * (f_along - face)  # how far into the object's side of the face
-        mid = (f_across >= c_lo) & (f_across <= c_hi) & (behind > 0.01)
+        # a free hand "behind" the face by less than the face's spread is at the face (the last
+        # free steps before a late push label): it would make a sliver of the object, that a
+        # route then cuts through
+        mid = (f_across >= c_lo) & (f_across <= c_hi) & (behind > spread[s])
         depth = float(np.percentile(behind[mid], 5)) if np.count_nonzero(mid) >= 5 else float(hi_l - lo_l)
         lo_a, hi_a = (face, face + depth) if s > 0 else (face - depth, face)
     if hi_a < lo_a:
