@@ -213,22 +213,34 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
             if miss > HAND_TOL:
                 raise UnreachableTargetError(
                     f"target {_target_text(model.groups[group], goal)} is {miss:.3g} beyond what the learned "
-                    "kinematics of group 0 (the robot) reaches over the observed joint range")
+                    "kinematics of group 0 (the robot) reaches over its joint range")
     t1 = time.perf_counter()
     g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
     via, predicted = _via_points(model, y, chain, g, goal)
+    if len(chain) > 1:
+        # the hand's contact must be a place it can be without pushing another object first: a
+        # direct link whose contacts were a push through the object between (its motion unseen
+        # under noise) puts the via point inside that object, and the push never happens there
+        other = inside_object(model, y, via[0]["point"])
+        if other is not None and other != chain[1]:
+            raise UnreachableTargetError(
+                f"the hand's contact to push group {chain[1]} lies inside group {other} at its present position")
     for v in via:  # an object that pushes must not have to go past where it was seen stopped
         if v["boundary"][0] != 0:
             p = v["boundary"][0]
             _check_stop(model, p, y[model.groups[p]], np.asarray(v["pusher_end"]), pushing=group)
-    if best is None and len(chain) > 1:
-        # outside the observed R: reachable when the hand can follow the whole chain in
-        # contact (DESIGN 12) — the via point of the first link was chosen for that
+    for p, end, slack in _pusher_ends(model, y, chain, goal):  # … nor past its rail's end
+        _check_rail(model, p, end, pushing=group, slack=slack)
+    if len(chain) > 1 and (best is None or _past_data(cells, y[model.groups[group]], goal)):
+        # outside the observed R, or inside an R-ball but past every observation the way the
+        # push goes (the ball reaches R_r beyond the data, where the hand may no longer follow):
+        # reachable when the hand can follow the whole chain in contact (DESIGN 12) — the via
+        # point of the first link was chosen for that
         miss = float(via[0].get("end_outside_reach", 0.0))
         if miss > HAND_TOL:
             raise UnreachableTargetError(
                 f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
-                "kinematics reaches over the observed joint range, pushing along the chain")
+                "kinematics reaches over the joint range, pushing along the chain")
     t2 = time.perf_counter()
     if best is not None:
         (off, _), dist = best[0], best[2]
@@ -239,6 +251,16 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
                 reach_relaxed=off > 0, reach_distance=None if dist is None else round(dist, 5),
                 reach_extrapolated=best is None, chain=list(chain),
                 timings_ms={"search": round(1e3 * (t1 - t0), 3), "via": round(1e3 * (t2 - t1), 3)})
+
+
+def _past_data(cells: list, now: np.ndarray, goal: np.ndarray) -> bool:
+    """Does a 1-D ``goal`` lie past every observed value of its group in the direction from ``now``?"""
+    if len(goal) != 1 or not cells:
+        return False
+    pts = np.concatenate([p for _, p in cells])[:, 0]
+    if not len(pts):
+        return False
+    return bool(goal[0] > pts.max()) if goal[0] > now[0] else bool(goal[0] < pts.min())
 
 
 def _nearest_in_cells(cells: list[np.ndarray], goal: np.ndarray) -> list[float]:
@@ -272,6 +294,53 @@ def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing
             msg = f"moving group {pushing} there needs group {group} at {float(goal[0]):.3f}, past {stop:.3f}"
         raise UnreachableTargetError(f"{msg}, where group {group} was seen stopped when pushed that way "
                                      "(the end of its travel)")
+
+
+def _pusher_ends(model, y, chain, goal):
+    """(pusher, its end value, slack) down a chain of 1-D groups, for pushing the tip to ``goal``.
+
+    Each object pusher ends where the group it pushes ends less their observed contact offset
+    (the median of pushed − pusher over the contacts that pushed that way; the contacts are
+    the data, a via point is one of them moved onto the SVM's F = 0).  The slack is the
+    offsets' 10-90 % spread.  Empty where a group of the chain is not 1-D.
+    """
+    out = []
+    end = np.asarray(goal, float)
+    for pusher, pushed in reversed(list(zip(chain, chain[1:]))):
+        if pusher == 0:
+            break
+        b = model.boundary_between(pusher, pushed)
+        if b is None or b.contact_x is None or not len(b.contact_x) or len(b.pusher_cols) != 1 or len(end) != 1:
+            break
+        k = len(b.pusher_cols)
+        off = b.contact_x[:, k:k + 1] - b.contact_x[:, :k]
+        way = np.sign(end - y[b.pushed_cols])
+        match = np.all(np.sign(b.contact_dv) == way, axis=1) if np.any(way) else np.ones(len(off), bool)
+        if np.count_nonzero(match) < MIN_FACE:
+            break
+        o = off[match, 0]
+        end = end - float(np.median(o))
+        out.append((pusher, end.copy(), float(np.subtract(*np.percentile(o, [90, 10])))))
+    return out
+
+
+def _check_rail(model, group: int, end: np.ndarray, *, pushing: int, slack: float = 0.0) -> None:
+    """Refuse when pushing ``pushing`` along the chain needs the pusher ``group`` past its rail's end.
+
+    The rails' limits are scene input (like the target's own rail check); where the pusher ends
+    is the learned mappings' prediction (``pusher_end``), so a target is refused only when that
+    end lies more than STOP_TOL plus ``slack`` (the spread of the contact offsets it is predicted
+    from, :func:`_pusher_ends`) outside the rail.
+    """
+    for c, v in zip(model.groups[group], np.ravel(end)):
+        rail = _rail_of(model.scene, c)
+        if rail is None:
+            continue
+        past = max(rail[1] - float(v), float(v) - rail[2])
+        if past > STOP_TOL + slack:
+            raise UnreachableTargetError(
+                f"moving group {pushing} there needs group {group} at {float(v):.3f}, beyond the end of "
+                f"{rail[0]}'s rail, which runs from {rail[1]:g} to {rail[2]:g}")
 
 
 def _links_observed(model, chain) -> bool:
