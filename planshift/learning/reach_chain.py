@@ -39,6 +39,8 @@ class HandReach:
     ----------
     kin : a fitted :class:`planshift.mapping.kinematic.KinematicMap` (``theta_min_``,
         ``theta_max_`` are the observed joint range).
+    limits : optional (n, 2) joint limits the arm states (scene input, like a rail's limits):
+        the range becomes the union of the observed one and these.
 
     Examples
     --------
@@ -51,11 +53,14 @@ class HandReach:
     (True, True)
     """
 
-    def __init__(self, kin) -> None:
+    def __init__(self, kin, limits=None) -> None:
         from scipy.spatial import cKDTree
 
         self.kin = kin
         lo, hi = np.asarray(kin.theta_min_, float), np.asarray(kin.theta_max_, float)
+        if limits is not None:  # the arm's stated joint limits widen the observed range
+            lim = np.asarray(limits, float)
+            lo, hi = np.minimum(lo, lim[:, 0]), np.maximum(hi, lim[:, 1])
         n = len(lo)
         per = max(2, int(round(_GRID_POINTS ** (1.0 / n))))
         if per ** n <= 1.5 * _GRID_POINTS:  # a grid (deterministic, covers the corners)
@@ -145,10 +150,20 @@ class HandReach:
 
 
 def hand_reach(model) -> HandReach:
-    """The model's :class:`HandReach` (built on first use; not stored in the model file)."""
+    """The model's :class:`HandReach` (built on first use; not stored in the model file).
+
+    Over the observed joint range widened to the joint limits the scene states (ours, DESIGN 12):
+    babbling may leave the corner of a joint's range unvisited (scene 24 of the family: joint 0
+    seen down to -1.14 of its -1.54), yet the kinematic map's model class is exact for a
+    revolute arm, so it predicts the hand there as well as inside (error < 1e-3 on that scene).
+    """
     hr = getattr(model, "_hand_reach", None)
     if hr is None or hr.kin is not model.kin:
-        hr = HandReach(model.kin)
+        arm = getattr(getattr(model, "scene", None), "arm", None)
+        limits = getattr(arm, "joint_limits", None)
+        if limits is not None and np.shape(limits) != (len(model.kin.theta_min_), 2):
+            limits = None
+        hr = HandReach(model.kin, limits)
         model._hand_reach = hr
     return hr
 
