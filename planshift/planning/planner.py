@@ -217,10 +217,12 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
     t1 = time.perf_counter()
     g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
     via, predicted = _via_points(model, y, chain, g, goal)
-    if len(chain) > 1:
-        # the hand's contact must be a place it can be without pushing another object first: a
-        # direct link whose contacts were a push through the object between (its motion unseen
-        # under noise) puts the via point inside that object, and the push never happens there
+    if len(chain) > 1 and chain != model.chain(group):
+        # a direct link's hand contact must be a place the hand can be without pushing another
+        # object first: where its contacts were a push through the object between (its motion
+        # unseen under noise) the via point lies inside that object, and the push never happens
+        # there.  (Not on the discovery's chain: in a gap between two objects their polygons,
+        # which overstate them a little, may overlap the contact.)
         other = inside_object(model, y, via[0]["point"])
         if other is not None and other != chain[1]:
             raise UnreachableTargetError(
@@ -231,11 +233,18 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
             _check_stop(model, p, y[model.groups[p]], np.asarray(v["pusher_end"]), pushing=group)
     for p, end, slack in _pusher_ends(model, y, chain, goal):  # … nor past its rail's end
         _check_rail(model, p, end, pushing=group, slack=slack)
-    if len(chain) > 1 and (best is None or _past_data(cells, y[model.groups[group]], goal)):
-        # outside the observed R, or inside an R-ball but past every observation the way the
-        # push goes (the ball reaches R_r beyond the data, where the hand may no longer follow):
-        # reachable when the hand can follow the whole chain in contact (DESIGN 12) — the via
-        # point of the first link was chosen for that
+    if best is not None and len(chain) > 1 and _past_data(cells, y[model.groups[group]], goal):
+        # inside an R-ball but past every observation the way the push goes: the ball reaches
+        # R_r beyond the data, where the hand may no longer follow.  The data say the hand did
+        # follow to the farthest push; from there it must follow the rest
+        miss = _follow_past_data(model, tau, group, y, goal, via[0])
+        if miss > HAND_TOL:
+            raise UnreachableTargetError(
+                f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
+                "kinematics reaches over the joint range, pushing on past the farthest push observed")
+    if best is None and len(chain) > 1:
+        # outside the observed R: reachable when the hand can follow the whole chain in
+        # contact (DESIGN 12) — the via point of the first link was chosen for that
         miss = float(via[0].get("end_outside_reach", 0.0))
         if miss > HAND_TOL:
             raise UnreachableTargetError(
@@ -261,6 +270,27 @@ def _past_data(cells: list, now: np.ndarray, goal: np.ndarray) -> bool:
     if not len(pts):
         return False
     return bool(goal[0] > pts.max()) if goal[0] > now[0] else bool(goal[0] < pts.min())
+
+
+def _follow_past_data(model, tau, group, y, goal, via0) -> float:
+    """How far outside its reach the hand must go to push a 1-D group on from the farthest push
+    observed (in the tip mode τ[-1], the way from ``y`` to ``goal``) to ``goal``.
+
+    The hand's position at that push is data; the rest of its path is the planned push's, scaled:
+    the mappings are linear (III.11), so the hand moves (pusher_end − via point) · (goal − far) /
+    (goal − now) beyond it.  The largest residual along that segment (0: it can follow).
+    """
+    col = model.groups[group][0]
+    rows = model.discovery.mode_data(tau[-1])["y"]
+    now, g = float(y[col]), float(goal[0])
+    if not len(rows) or g == now:
+        return 0.0
+    far_row = rows[int(np.argmax(rows[:, col]))] if g > now else rows[int(np.argmin(rows[:, col]))]
+    far = float(far_row[col])
+    hand = far_row[model.groups[0]]
+    whole = np.asarray(via0["pusher_end"], float) - np.asarray(via0["point"], float)
+    end = hand + whole * (g - far) / (g - now)
+    return hand_reach(model).path_residual(hand, end)
 
 
 def _nearest_in_cells(cells: list[np.ndarray], goal: np.ndarray) -> list[float]:
