@@ -112,4 +112,7 @@ def _follow_past_data(model, tau, group, y, goal, via0) -> float:
     hand = far_row[model.groups[0]]
     whole = np.asarray(via0["pusher_end"], float) - np.asarray(via0["point"], float)
     end = hand + whole * (g - far) / (g - now)
-    return hand_reach(model).path_residual(hand, end)
+    hr = hand_reach(model)
+    # the hand was at ``hand`` (data): whatever residual the learned kinematics gives there is the
+    # map's error near the edge of the reach (or noise), not a place it cannot go
+    return max(0.0, hr.path_residual(hand, end) - hr.residual(hand))

@@ -237,9 +237,11 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
         _check_rail(model, p, end, pushing=group, slack=slack)
     if best is not None and len(chain) > 1 and _past_data(cells, y[model.groups[group]], goal):
         # inside an R-ball but past every observation the way the push goes: the ball reaches
-        # R_r beyond the data, where the hand may no longer follow.  The data say the hand did
-        # follow to the farthest push; from there it must follow the rest
-        miss = _follow_past_data(model, tau, group, y, goal, via[0])
+        # R_r beyond the data, where the hand may no longer follow.  Refused only when neither the
+        # planned push (through the mappings, which may be off) nor the rest of the push on from
+        # where the hand was at the farthest push observed (data, at whatever contact it had
+        # there) is one the hand can follow
+        miss = min(float(via[0].get("end_outside_reach", 0.0)), _follow_past_data(model, tau, group, y, goal, via[0]))
         if miss > HAND_TOL:
             raise UnreachableTargetError(
                 f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
