@@ -202,7 +202,9 @@ def test_targets_just_past_the_reachable_region_are_planned_through_the_chain(pa
     outside = plan(m, observation=start.y, joints=start.theta, target={index: edge + 1e-3})
     assert outside.reach_extrapolated and outside.mode_sequence == inside.mode_sequence
     # far past it, but inside its rail (the rail's end is a refusal of its own): the hand cannot follow
+    # — or, for the disc, the box pushing it would have to go past the end of its own rail first
     far = min(edge + 1.0, m.scene.objects[group - 1].rail.limits[1] - 0.01)
-    with pytest.raises(UnreachableTargetError, match="beyond what the learned kinematics reaches") as err:
+    with pytest.raises(UnreachableTargetError,
+                       match="beyond what the learned kinematics reaches|beyond the end of object1's rail") as err:
         plan(m, observation=start.y, joints=start.theta, target={index: far})
     assert err.value.kind == "infeasible"
