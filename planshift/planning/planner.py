@@ -34,6 +34,8 @@ from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
 from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
+from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_past_data, _past_data,
+                                             _pusher_ends, _rail_of)
 from planshift.validation import finite_vector
 
 
@@ -213,14 +215,37 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
             if miss > HAND_TOL:
                 raise UnreachableTargetError(
                     f"target {_target_text(model.groups[group], goal)} is {miss:.3g} beyond what the learned "
-                    "kinematics of group 0 (the robot) reaches over the observed joint range")
+                    "kinematics of group 0 (the robot) reaches over its joint range")
     t1 = time.perf_counter()
     g = best[1] if best is not None else tuple(("c0:0", b) for b in want_bins)
     via, predicted = _via_points(model, y, chain, g, goal)
+    if len(chain) > 1 and chain != model.chain(group):
+        # a direct link's hand contact must be a place the hand can be without pushing another
+        # object first: where its contacts were a push through the object between (its motion
+        # unseen under noise) the via point lies inside that object, and the push never happens
+        # there.  (Not on the discovery's chain: in a gap between two objects their polygons,
+        # which overstate them a little, may overlap the contact.)
+        other = inside_object(model, y, via[0]["point"])
+        if other is not None and other != chain[1]:
+            raise UnreachableTargetError(
+                f"the hand's contact to push group {chain[1]} lies inside group {other} at its present position")
     for v in via:  # an object that pushes must not have to go past where it was seen stopped
         if v["boundary"][0] != 0:
             p = v["boundary"][0]
             _check_stop(model, p, y[model.groups[p]], np.asarray(v["pusher_end"]), pushing=group)
+    for p, end, slack in _pusher_ends(model, y, chain, goal):  # … nor past its rail's end
+        _check_rail(model, p, end, pushing=group, slack=slack)
+    if best is not None and len(chain) > 1 and _past_data(cells, y[model.groups[group]], goal):
+        # inside an R-ball but past every observation the way the push goes: the ball reaches
+        # R_r beyond the data, where the hand may no longer follow.  Refused only when neither the
+        # planned push (through the mappings, which may be off) nor the rest of the push on from
+        # where the hand was at the farthest push observed (data, at whatever contact it had
+        # there) is one the hand can follow
+        miss = min(float(via[0].get("end_outside_reach", 0.0)), _follow_past_data(model, tau, group, y, goal, via[0]))
+        if miss > HAND_TOL:
+            raise UnreachableTargetError(
+                f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
+                "kinematics reaches over the joint range, pushing on past the farthest push observed")
     if best is None and len(chain) > 1:
         # outside the observed R: reachable when the hand can follow the whole chain in
         # contact (DESIGN 12) — the via point of the first link was chosen for that
@@ -228,7 +253,7 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
         if miss > HAND_TOL:
             raise UnreachableTargetError(
                 f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
-                "kinematics reaches over the observed joint range, pushing along the chain")
+                "kinematics reaches over the joint range, pushing along the chain")
     t2 = time.perf_counter()
     if best is not None:
         (off, _), dist = best[0], best[2]
@@ -252,10 +277,6 @@ def _nearest_in_cells(cells: list[np.ndarray], goal: np.ndarray) -> list[float]:
         return [float(np.min(np.linalg.norm(pts - goal, axis=1))) for pts in cells]
     d = np.linalg.norm(np.concatenate(cells) - goal, axis=1)
     return [float(v) for v in np.minimum.reduceat(d, np.cumsum([0] + sizes[:-1]))]
-
-
-#: a target this far past where a group was seen stopped is refused
-STOP_TOL = 0.02
 
 
 def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing: int | None = None) -> None:
@@ -303,20 +324,6 @@ def _target_text(cols, goal) -> str:
     if len(cols) == 1:
         return f"y[{cols[0]}] = {float(goal[0]):.3f}"
     return "(" + ", ".join(f"y[{c}]" for c in cols) + ") = (" + ", ".join(f"{float(v):.3f}" for v in goal) + ")"
-
-
-def _rail_of(scene, col: int):
-    """(object name, lo, hi) of the rail whose position is observed at ``col``, or None.
-
-    The scene states its rails' limits (they are input, like the arm's lengths); the learner never
-    uses them, but a target beyond one is impossible whatever was learned, and the reason says so.
-    """
-    label = scene.observation_labels()[col]
-    name, _, var = label.partition(".")
-    for obj in scene.objects:
-        if obj.name == name and var == "q":
-            return obj.name, float(obj.rail.limits[0]), float(obj.rail.limits[1])
-    return None
 
 
 def _via_points(model, y, chain, g, goal):
@@ -461,8 +468,6 @@ def _followable(hr, qs: list, shift: np.ndarray) -> tuple[np.ndarray, float]:
     return best
 
 
-#: straight contacts that make a face to choose the via point on (a median of 3 outvotes one outlier)
-MIN_FACE = 3
 #: how far along the push normal the via point may move from the contact it starts at
 PROJECT_REACH = 0.1
 #: points per scan: 41 over ±PROJECT_REACH is a 5 mm grid, the same again inside a bracket 0.125 mm
