@@ -88,10 +88,11 @@ def test_summary_counts_and_slices():
 
 
 @pytest.mark.slow
-def test_two_scenes_end_to_end(tmp_path):
-    """Learn on two family scenes (one object; two, with a tool), run their targets in DART, restart, summarise."""
+def test_three_scenes_end_to_end(tmp_path):
+    """Learn on three family scenes (the issue's smoke run: one object; two, with a tool; scene 9), run their
+    targets in DART, restart, summarise."""
     out = tmp_path / "runs.jsonl"
-    cmd = [sys.executable, os.path.join(ROOT, "bench", "generalisation.py"), "--scenes", "0,3", "--targets", "1",
+    cmd = [sys.executable, os.path.join(ROOT, "bench", "generalisation.py"), "--scenes", "0,3,9", "--targets", "1",
            "--paper-seeds", "", "--jobs", "2", "--out", str(out)]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
     assert run.returncode == 0, run.stderr[-2000:]
@@ -99,8 +100,8 @@ def test_two_scenes_end_to_end(tmp_path):
     scenes = [r for r in lines if r["record"] == "scene"]
     targets = [r for r in lines if r["record"] == "target"]
     summary = lines[-1]
-    assert summary["record"] == "summary" and sorted(summary["scenes"]) == ["family-0", "family-3"]
-    assert len(scenes) == 2 and all(s["learn_error"] is None and s["learn_s"] > 0 for s in scenes)
+    assert summary["record"] == "summary" and sorted(summary["scenes"]) == ["family-0", "family-3", "family-9"]
+    assert len(scenes) == 3 and all(s["learn_error"] is None and s["learn_s"] > 0 for s in scenes)
     assert any(s["tool_scene"] for s in scenes) and not all(s["tool_scene"] for s in scenes)
     assert {t["outcome"] for t in targets} <= {"success", "failed", "refused"}  # no crash
     assert {t["kind"] for t in targets} >= {"feasible", "rail_limit", "push_chain", "arm_reach"}
