@@ -304,9 +304,13 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
             links[(p, h)] = gm
         else:
             maps[h] = gm
-        if not refit_boundaries or (refit_boundaries in ("new", "new+directions") and (p, h) in boundaries and not (
-                refit_boundaries == "new+directions" and _new_direction(boundaries[(p, h)], data, ups, groups[h]))):
-            continue  # step 5 only adds boundaries first seen there (e.g. box–disc); step 6 also those pushed a new way
+        if not refit_boundaries:
+            continue
+        if refit_boundaries in ("new", "new+directions") and (p, h) in boundaries:
+            # step 5 only adds boundaries first seen there (e.g. box–disc); step 6 also those pushed a new way
+            if not (refit_boundaries == "new+directions"
+                    and _new_direction(boundaries[(p, h)], data, ups, groups[h])):
+                continue
         lows = np.isin(lab, [lo for lo, _ in ctx])
         sel = lows | ups
         d = np.where(lows[sel], 1, -1)

@@ -189,8 +189,8 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
                   start: str = "nystroem") -> list[DualFit]:
     """Fit at one sigma and several nu (working-set rounds, warm starts).
 
-    * ``n <= max_points`` (or ``max_points`` None): one QP on all points, the
-      paper's problem exactly.
+    * ``max_points`` None (or ``n <= max_points`` with ``start="sample"``): one QP
+      on all points, the paper's problem exactly.
     * Otherwise round 0 solves on a stratified importance sample
       (:func:`planshift.boundary.svm.working_set.select_working_set`); each further round
       evaluates the margins of *all* points under the provisional F and solves
@@ -233,7 +233,7 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
         How the first working set is found.  "sample" (round 0 above); "nystroem"
         (ours, issue 13): the low-rank primal of :mod:`planshift.boundary.svm.nystrom`
         at the same (sigma, nu) gives every point's margin, the points with a
-        margin below 1 + ``slack`` are the first working set and w_k = nu c_k xi_k
+        margin below 1 + ``NYSTROEM_SLACK`` are the first working set and w_k = nu c_k xi_k
         its warm start -- then also when ``n <= max_points``, where the rounds'
         certificate makes the answer the full QP's.  Measured: fewer ADMM
         iterations and rounds (bench/README.md).

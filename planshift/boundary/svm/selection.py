@@ -198,26 +198,24 @@ def select_hyperparameters(S: np.ndarray, d: np.ndarray, *, sigma=None, nu=None,
         try:
             for f in range(k if k > 1 else 1):
                 tr, va = fold != f, fold == f
+                c_tr = class_weights(d[tr], class_weight)
                 if search == "nystroem":
                     # the same seed per fold for every sigma: the landmarks do not move
                     nmap = NystroemMap.fit(S[tr], s, np.random.default_rng(seed + f),
                                            bias_scale=bias_scale)
-                    P = nmap.features(S[tr])
-                    Pva = nmap.features(S[va])
-                    for j, th in enumerate(l2svm_path(P, d[tr], class_weights(d[tr], class_weight), nus)):
+                    P, Pva = nmap.features(S[tr]), nmap.features(S[va])
+                    for j, th in enumerate(l2svm_path(P, d[tr], c_tr, nus)):
                         oof[j, va] = d[va] * (Pva @ th)
                         n_sup[j] += int(np.sum(d[tr] * (P @ th) < 1.0))
-                    if progress is not None:
-                        progress((i_s + (f + 1) / max(k, 1)) / (len(sigmas) + 1))
-                    continue
-                fits = fit_dual_path(S[tr], d[tr], class_weights(d[tr], class_weight), s, nus,
-                                     max_points=search_points, rng=np.random.default_rng(seed + f),
-                                     bias_scale=bias_scale, solver_options=solver_options,
-                                     rounds=SEARCH_ROUNDS, near_fraction=near_fraction,
-                                     extra_rounds=0, final=False, start="sample")
-                for j, fit in enumerate(fits):
-                    oof[j, va] = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
-                    n_sup[j] += len(fit.support)
+                else:
+                    fits = fit_dual_path(S[tr], d[tr], c_tr, s, nus,
+                                         max_points=search_points, rng=np.random.default_rng(seed + f),
+                                         bias_scale=bias_scale, solver_options=solver_options,
+                                         rounds=SEARCH_ROUNDS, near_fraction=near_fraction,
+                                         extra_rounds=0, final=False, start="sample")
+                    for j, fit in enumerate(fits):
+                        oof[j, va] = margins(S[va], d[va], S[tr][fit.support], fit.coef, s, fit.intercept)
+                        n_sup[j] += len(fit.support)
                 if progress is not None:  # per fold too: a refit searches only 3 sigmas (issue 13)
                     progress((i_s + (f + 1) / max(k, 1)) / (len(sigmas) + 1))
         except SolverError as exc:
