@@ -308,6 +308,19 @@ class BoundaryCurve:
         out = 2.0 * self.v2[k]
         return out[0] if scalar else out
 
+    def _closest_grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """The dense sample of :meth:`closest_s` (grid, z(grid)), computed once per curve.
+
+        The curve is immutable and learning's transition labelling (III.27) asks for the
+        nearest point of the same curves thousands of times.
+        """
+        cached = self.__dict__.get("_grid_cache")
+        if cached is None:
+            grid = np.linspace(0.0, self.n_segments, _CLOSEST_SAMPLES * self.n_segments + 1)
+            cached = (grid, self.z(grid))
+            object.__setattr__(self, "_grid_cache", cached)
+        return cached
+
     def closest_s(self, y: Any) -> float | np.ndarray:
         """Parameter of the curve point nearest to ``y``.
 
@@ -335,21 +348,26 @@ class BoundaryCurve:
         if Y.ndim != 2 or Y.shape[1] != self.dim:
             raise InvalidInputError(f"y must have shape ({self.dim},) or (n, {self.dim})")
         L = self.n_segments
-        grid = np.linspace(0.0, L, _CLOSEST_SAMPLES * L + 1)
-        Z = self.z(grid)
+        grid, Z = self._closest_grid()
         d2 = np.sum((Y[:, None, :] - Z[None, :, :]) ** 2, axis=2)
         s = grid[np.argmin(d2, axis=1)]
         best = np.min(d2, axis=1)
         h = 1.0 / _CLOSEST_SAMPLES
         lo, hi = np.maximum(s - h, 0.0), np.minimum(s + h, float(L))
         for _ in range(8):
-            r = self.z(s) - Y
-            t = self.dz(s)
+            # s stays in [0, L] (clipped below), so the segment split is done once per
+            # step for z, z' and z'' together -- the same arithmetic as z/dz/ddz
+            k = np.minimum(np.floor(s).astype(int), L - 1)
+            p = (s - k)[:, None]
+            r = self.nodes[k] + self.v1[k] * p + self.v2[k] * p**2 - Y
+            t = self.v1[k] + 2.0 * self.v2[k] * p
             g = np.sum(r * t, axis=1)
-            gp = np.sum(t * t, axis=1) + np.sum(r * self.ddz(s), axis=1)
+            gp = np.sum(t * t, axis=1) + np.sum(r * (2.0 * self.v2[k]), axis=1)
             step = np.where(gp > 1e-300, -g / np.where(gp > 1e-300, gp, 1.0), 0.0)
             s_new = np.clip(s + step, lo, hi)
-            d_new = np.sum((self.z(s_new) - Y) ** 2, axis=1)
+            k = np.minimum(np.floor(s_new).astype(int), L - 1)
+            p = (s_new - k)[:, None]
+            d_new = np.sum((self.nodes[k] + self.v1[k] * p + self.v2[k] * p**2 - Y) ** 2, axis=1)
             better = d_new <= best
             s = np.where(better, s_new, s)
             best = np.where(better, d_new, best)

@@ -145,8 +145,10 @@ class Boundary:
         except PlanshiftError:
             return "c0:0", lab_y
         p = y[self.pusher_cols]
-        best = min(range(len(parts)), key=lambda c: float(np.linalg.norm(parts[c].z(parts[c].closest_s(p)) - p)))
-        s = float(parts[best].closest_s(p))
+        # one nearest-point search per curve (it was run twice for the chosen one)
+        ss = [float(part.closest_s(p)) for part in parts]
+        best = min(range(len(parts)), key=lambda c: float(np.linalg.norm(parts[c].z(ss[c]) - p)))
+        s = ss[best]
         return f"c{best}:{int(round(s / s_step))}", lab_y
 
     def stats(self) -> dict:
