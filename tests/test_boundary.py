@@ -344,3 +344,43 @@ def test_ipopt_failure_is_a_solver_error():
         fit_boundary(circle_F(), Q, arc(-1.2, 1.2, 25, noise=0.003), ipopt_options={"max_iter": 1})
     assert info.value.solver == "ipopt"
     assert info.value.status == "Maximum_Iterations_Exceeded"
+
+
+def test_push_normal_memo_follows_the_map_and_returns_fresh_arrays():
+    # push_normal is memoised on the sign of dv and on the map's global fit (issue 13): a
+    # refit map must give its own normal, and a caller mutating the answer must not
+    # change the next one.
+    from planshift.boundary.learned import Boundary
+    from planshift.mapping.adapters import GroupMap
+
+    rng = np.random.default_rng(5)
+    x = np.column_stack([rng.uniform(0.5, 1.5, 200), rng.uniform(-0.2, 0.2, 200), rng.uniform(0.3, 1.2, 200)])
+    du = rng.normal(0, 0.01, (200, 2))
+    b = Boundary(lower=0, upper=1, pusher=0, pushed=1, pusher_cols=[0, 1], pushed_cols=[2],
+                 svm=None, f_range=1.0, bin_width=0.1)
+    gm = GroupMap().fit(x, du, du[:, :1])
+    for dv in (np.array([0.3]), np.array([-0.01]), np.array([0.0])):
+        want = -gm.dlower_global(np.sign(dv))
+        want = want / (np.linalg.norm(want) + 1e-12)
+        for _ in range(3):  # computed, then memoised twice
+            got = b.push_normal(gm, dv)
+            assert np.array_equal(got, want)
+            got += 7.0  # the caller owns what it got
+    gm.fit(x, du, du[:, 1:2])  # the same object refit: another push relation
+    want = -gm.dlower_global(np.array([1.0]))
+    assert np.array_equal(b.push_normal(gm, np.array([0.3])), want / (np.linalg.norm(want) + 1e-12))
+
+
+def test_closest_s_per_curve_matches_a_dense_search():
+    # closest_s keeps its coarse sample per curve (issue 13): every curve must use its own,
+    # and the nearest point must be the one a fine brute-force search finds.
+    rng = np.random.default_rng(11)
+    curves = [BoundaryCurve(np.cumsum(rng.normal(size=(n, 2)), 0), np.zeros(1), np.zeros(n), 1.0)
+              for n in (9, 9, 5)]
+    Y = rng.normal(scale=2.0, size=(12, 2))
+    for _ in range(2):  # the second pass uses the kept samples
+        for c in curves:
+            fine = np.linspace(0.0, c.n_segments, 40001)
+            d2 = np.sum((Y[:, None, :] - c.z(fine)[None]) ** 2, axis=2)
+            got = np.sum((c.z(c.closest_s(Y)) - Y) ** 2, axis=1)
+            assert np.all(got <= d2.min(axis=1) + 1e-9)

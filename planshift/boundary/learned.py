@@ -16,6 +16,11 @@ from planshift.boundary.fit import boundary_from_arrays, boundary_stats, fit_bou
 from planshift.errors import PlanshiftError, SolverError
 from planshift.learning.reach import bin_centre, bin_label
 from planshift.boundary.svm.estimator import BoundarySVM
+from planshift.mapping.adapters import GroupMap
+
+# push_normal's memo: entries per boundary (a map's refit changes the key, so old
+# entries are only dead weight; a bound keeps them few).
+_NORMALS_MAX = 256
 
 
 @dataclass
@@ -38,6 +43,7 @@ class Boundary:
     contact_dv: np.ndarray | None = None  # the pushed group's displacement in that step
     contact_du: np.ndarray | None = None  # the pusher's displacement in that step
     _fc: object = None
+    _normals: dict = field(default_factory=dict, repr=False, compare=False)
     uid: str = field(default_factory=lambda: __import__("uuid").uuid4().hex)  # solver-cache key
 
     # -- F on x = [y(pusher); y(pushed)] ---------------------------------------------
@@ -133,8 +139,25 @@ class Boundary:
 
         Taken from the observed push, not from ∇F, which extrapolates where contacts are few.
         """
-        d = group_map.dlower_global(np.sign(dv))
-        return -d / (np.linalg.norm(d) + 1e-12)
+        sign = np.sign(np.asarray(dv, float))
+        # It depends on dv only through its sign pattern (3^d_j of them) and on the map only
+        # through its global fit, yet exploration asks it for every stored contact at every
+        # choice (6,462 calls in a paper learn, each a damped pseudo-inverse): memoised on
+        # exactly what the answer is computed from, so the answer is the same bits.
+        key = None
+        if type(group_map).dlower_global is GroupMap.dlower_global:
+            P = np.asarray(group_map.P_global_, float)
+            key = (P.shape, P.tobytes(), float(group_map.damping), sign.shape, sign.tobytes())
+            hit = self._normals.get(key)
+            if hit is not None:
+                return hit.copy()
+        d = group_map.dlower_global(sign)
+        out = -d / (np.linalg.norm(d) + 1e-12)
+        if key is not None:
+            if len(self._normals) >= _NORMALS_MAX:
+                self._normals.clear()
+            self._normals[key] = out.copy()
+        return out
 
     def label_of(self, y: np.ndarray, *, s_step: float = 1.0) -> tuple[str, str]:
         """Identification (ℓ_s, ℓ_y) of a transition observed at y (III.27–III.28)."""
