@@ -116,3 +116,84 @@ def _follow_past_data(model, tau, group, y, goal, via0) -> float:
     # the hand was at ``hand`` (data): whatever residual the learned kinematics gives there is the
     # map's error near the edge of the reach (or noise), not a place it cannot go
     return max(0.0, hr.path_residual(hand, end) - hr.residual(hand))
+
+
+def _moved(model, dv: np.ndarray) -> np.ndarray:
+    """Rows of ``dv`` (pushed steps) in which the pushed group moved at all: past the learner's
+    smallest motion threshold (its ``floor``).  Without noise a step labelled as a push may move
+    the object by a settling 2e-5 with the hand far away; it pushed the object no way."""
+    floor = float(getattr(model.discovery, "floor", 0.0) or 0.0)
+    return np.max(np.abs(dv), axis=1) >= floor
+
+
+def _theil_sen(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Median of the pairwise slopes dp/dq (per column of p (N, d)) over pairs 1 cm apart or more."""
+    i, j = np.triu_indices(len(q), 1)
+    dq = q[j] - q[i]
+    keep = np.abs(dq) > 0.01
+    if not np.any(keep):
+        return np.full(p.shape[1], np.nan)
+    return np.median((p[j[keep]] - p[i[keep]]) / dq[keep, None], axis=0)
+
+
+#: observed contacts (quantiles across the face) whose own push the hand is tried on
+_FOLLOW_CONTACTS = 9
+
+
+def _follow_contacts(model, y, chain, goal) -> float | None:
+    """How far outside its reach the hand must go to push a chain of 1-D groups to ``goal``, from
+    the observed contacts themselves (ours, DESIGN 12): None where that cannot be said.
+
+    The planned push moves the hand by the mapping's follow slope (P⁺) times the whole displacement
+    of the first object; a slope a few per cent off (partial-contact steps in P's fit) or tilted off
+    the rail puts the end centimetres from where the hand will be, at the edge of the reach.  Here:
+
+    * the first object's end is where the chain's contact offsets put it (:func:`_pusher_ends`, the
+      data, as the rail check uses);
+    * each observed hand contact that pushed it that way is carried with the object along the line
+      the contacts themselves trace (pusher position against pushed value, Theil–Sen: positions,
+      unlike steps, are not biased by a step that began before the contact);
+    * the hand can follow when, for some of them, the push from where that contact is now to where
+      it is at the end stays in the reach (the oracle's "some contact offset is reachable").
+    """
+    if len(chain) < 2 or any(len(model.groups[g]) != 1 for g in chain[1:]):
+        return None
+    first = chain[1]
+    ends = _pusher_ends(model, y, chain, goal)
+    if len(ends) != len(chain) - 2:
+        return None
+    v1 = float(ends[-1][1][0]) if ends else float(np.ravel(goal)[0])
+    b = model.boundary_between(0, first)
+    if b is None or b.contact_x is None or not len(b.contact_x) or b.contact_dv is None:
+        return None
+    now = float(y[model.groups[first]][0])
+    if v1 == now:
+        return 0.0
+    k = len(b.pusher_cols)
+    way = np.sign(v1 - now)
+    sel = (np.sign(b.contact_dv[:, 0]) == way) & _moved(model, b.contact_dv)
+    if np.count_nonzero(sel) < MIN_FACE:
+        return None
+    p, q = b.contact_x[sel, :k], b.contact_x[sel, k]
+    rho = _theil_sen(q, p)
+    if not np.all(np.isfinite(rho)):
+        return None
+    # inliers of the face: the contacts' offset from the line, across it (a spurious contact with the
+    # hand elsewhere is far off it)
+    base = p - q[:, None] * rho
+    lat = rho / (np.linalg.norm(rho) + 1e-12)
+    across = base @ np.array([-lat[1], lat[0]]) if k == 2 else base[:, 0]
+    dev = np.abs(across - np.median(across))
+    keep = dev <= max(3.0 * 1.4826 * float(np.median(dev)), 0.01)
+    if np.count_nonzero(keep) < MIN_FACE:
+        return None
+    base = base[keep]
+    # a few contacts across the face, by quantile of where along the face they touched
+    order = np.argsort(base @ np.array([-lat[1], lat[0]]) if k == 2 else base[:, 0])
+    pick = order[np.unique(np.linspace(0, len(order) - 1, _FOLLOW_CONTACTS).round().astype(int))]
+    hr = hand_reach(model)
+    starts, stops = base[pick] + now * rho, base[pick] + v1 * rho
+    paths = [hr.path_points(a, c, spacing=0.05) for a, c in zip(starts, stops)]
+    res = hr.solve_many(np.vstack(paths))[1]
+    cuts = np.cumsum([0] + [len(pp) for pp in paths])
+    return float(min(np.max(res[cuts[i]:cuts[i + 1]]) for i in range(len(paths))))

@@ -34,8 +34,8 @@ from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
 from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
-from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_past_data, _past_data,
-                                             _pusher_ends, _rail_of)
+from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_contacts, _follow_past_data,
+                                             _moved, _past_data, _pusher_ends, _rail_of)
 from planshift.validation import finite_vector
 
 
@@ -250,6 +250,9 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
         # outside the observed R: reachable when the hand can follow the whole chain in
         # contact (DESIGN 12) — the via point of the first link was chosen for that
         miss = float(via[0].get("end_outside_reach", 0.0))
+        if miss > HAND_TOL:  # the planned push extrapolates the mapping's slope: ask the contacts too
+            data = _follow_contacts(model, y, chain, goal)
+            miss = miss if data is None else min(miss, data)
         if miss > HAND_TOL:
             raise UnreachableTargetError(
                 f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
@@ -396,6 +399,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     seen = b.contacts_now(y_pushed, gmap)
     signs = np.sign(b.contact_dv)
     match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
+    match &= _moved(model, b.contact_dv)  # a step that moved it no way pushed it no way
     if not np.any(match):
         raise UnreachableTargetError(f"no push in the needed direction was ever observed for group {b.pushed}: "
                                      "learn with a larger budget", kind="unexplored")
