@@ -150,13 +150,15 @@ def _follow_contacts(model, y, chain, goal) -> float | None:
 
     * the first object's end is where the chain's contact offsets put it (:func:`_pusher_ends`, the
       data, as the rail check uses);
-    * each observed hand contact that pushed it that way is carried with the object along the line
-      the contacts themselves trace (pusher position against pushed value, Theil–Sen: positions,
-      unlike steps, are not biased by a step that began before the contact);
+    * each observed hand contact that pushed it that way is carried with the object along the
+      mapping's follow direction, as far per unit of the object as the contacts themselves moved
+      along it (their position against the pushed value, Theil–Sen: positions, unlike steps, are not
+      biased by a step that began before the contact; a lateral slope from a handful of contacts
+      would be the hand's drift, family scene 26, where it let the hand "follow" a push it cannot);
     * the hand can follow when, for some of them, the push from where that contact is now to where
       it is at the end stays in the reach (the oracle's "some contact offset is reachable").
     """
-    if len(chain) < 2 or any(len(model.groups[g]) != 1 for g in chain[1:]):
+    if len(chain) < 2 or len(model.groups[0]) != 2 or any(len(model.groups[g]) != 1 for g in chain[1:]):
         return None
     first = chain[1]
     ends = _pusher_ends(model, y, chain, goal)
@@ -175,21 +177,25 @@ def _follow_contacts(model, y, chain, goal) -> float | None:
     if np.count_nonzero(sel) < MIN_FACE:
         return None
     p, q = b.contact_x[sel, :k], b.contact_x[sel, k]
-    rho = _theil_sen(q, p)
-    if not np.all(np.isfinite(rho)):
+    # the line's direction is the mapping's (fitted on every pushing step); how far a contact moves
+    # along it per unit of the pushed group is the contacts' own (their positions along it against
+    # the pushed value): a lateral slope from a handful of contacts is the hand's drift, not the rail
+    f = np.asarray(model.map_between(0, first).follow_, float)[:, 0]
+    along = f / (np.linalg.norm(f) + 1e-12)
+    beta = float(_theil_sen(q, (p @ along)[:, None])[0])
+    if not (np.isfinite(beta) and beta > 0):
         return None
-    # inliers of the face: the contacts' offset from the line, across it (a spurious contact with the
-    # hand elsewhere is far off it)
+    rho = beta * along
     base = p - q[:, None] * rho
-    lat = rho / (np.linalg.norm(rho) + 1e-12)
-    across = base @ np.array([-lat[1], lat[0]]) if k == 2 else base[:, 0]
-    dev = np.abs(across - np.median(across))
+    # inliers of the face: the contacts' offset along the line (a spurious contact, with the hand
+    # elsewhere, lies off it)
+    dev = np.abs(base @ along - np.median(base @ along))
     keep = dev <= max(3.0 * 1.4826 * float(np.median(dev)), 0.01)
     if np.count_nonzero(keep) < MIN_FACE:
         return None
     base = base[keep]
     # a few contacts across the face, by quantile of where along the face they touched
-    order = np.argsort(base @ np.array([-lat[1], lat[0]]) if k == 2 else base[:, 0])
+    order = np.argsort(base @ np.array([-along[1], along[0]]))
     pick = order[np.unique(np.linspace(0, len(order) - 1, _FOLLOW_CONTACTS).round().astype(int))]
     hr = hand_reach(model)
     starts, stops = base[pick] + now * rho, base[pick] + v1 * rho
