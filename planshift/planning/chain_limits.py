@@ -116,3 +116,90 @@ def _follow_past_data(model, tau, group, y, goal, via0) -> float:
     # the hand was at ``hand`` (data): whatever residual the learned kinematics gives there is the
     # map's error near the edge of the reach (or noise), not a place it cannot go
     return max(0.0, hr.path_residual(hand, end) - hr.residual(hand))
+
+
+def _moved(model, dv: np.ndarray) -> np.ndarray:
+    """Rows of ``dv`` (pushed steps) in which the pushed group moved at all: past the learner's
+    smallest motion threshold (its ``floor``).  Without noise a step labelled as a push may move
+    the object by a settling 2e-5 with the hand far away; it pushed the object no way."""
+    floor = float(getattr(model.discovery, "floor", 0.0) or 0.0)
+    return np.max(np.abs(dv), axis=1) >= floor
+
+
+def _theil_sen(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Median of the pairwise slopes dp/dq (per column of p (N, d)) over pairs 1 cm apart or more."""
+    i, j = np.triu_indices(len(q), 1)
+    dq = q[j] - q[i]
+    keep = np.abs(dq) > 0.01
+    if not np.any(keep):
+        return np.full(p.shape[1], np.nan)
+    return np.median((p[j[keep]] - p[i[keep]]) / dq[keep, None], axis=0)
+
+
+#: observed contacts (quantiles across the face) whose own push the hand is tried on
+_FOLLOW_CONTACTS = 9
+
+
+def _follow_contacts(model, y, chain, goal) -> float | None:
+    """How far outside its reach the hand must go to push a chain of 1-D groups to ``goal``, from
+    the observed contacts themselves (ours, DESIGN 12): None where that cannot be said.
+
+    The planned push moves the hand by the mapping's follow slope (P⁺) times the whole displacement
+    of the first object; a slope a few per cent off (partial-contact steps in P's fit) or tilted off
+    the rail puts the end centimetres from where the hand will be, at the edge of the reach.  Here:
+
+    * the first object's end is where the chain's contact offsets put it (:func:`_pusher_ends`, the
+      data, as the rail check uses);
+    * each observed hand contact that pushed it that way is carried with the object along the
+      mapping's follow direction, as far per unit of the object as the contacts themselves moved
+      along it (their position against the pushed value, Theil–Sen: positions, unlike steps, are not
+      biased by a step that began before the contact; a lateral slope from a handful of contacts
+      would be the hand's drift, family scene 26, where it let the hand "follow" a push it cannot);
+    * the hand can follow when, for some of them, the push from where that contact is now to where
+      it is at the end stays in the reach (the oracle's "some contact offset is reachable").
+    """
+    if len(chain) < 2 or len(model.groups[0]) != 2 or any(len(model.groups[g]) != 1 for g in chain[1:]):
+        return None
+    first = chain[1]
+    ends = _pusher_ends(model, y, chain, goal)
+    if len(ends) != len(chain) - 2:
+        return None
+    v1 = float(ends[-1][1][0]) if ends else float(np.ravel(goal)[0])
+    b = model.boundary_between(0, first)
+    if b is None or b.contact_x is None or not len(b.contact_x) or b.contact_dv is None:
+        return None
+    now = float(y[model.groups[first]][0])
+    if v1 == now:
+        return 0.0
+    k = len(b.pusher_cols)
+    way = np.sign(v1 - now)
+    sel = (np.sign(b.contact_dv[:, 0]) == way) & _moved(model, b.contact_dv)
+    if np.count_nonzero(sel) < MIN_FACE:
+        return None
+    p, q = b.contact_x[sel, :k], b.contact_x[sel, k]
+    # the line's direction is the mapping's (fitted on every pushing step); how far a contact moves
+    # along it per unit of the pushed group is the contacts' own (their positions along it against
+    # the pushed value): a lateral slope from a handful of contacts is the hand's drift, not the rail
+    f = np.asarray(model.map_between(0, first).follow_, float)[:, 0]
+    along = f / (np.linalg.norm(f) + 1e-12)
+    beta = float(_theil_sen(q, (p @ along)[:, None])[0])
+    if not (np.isfinite(beta) and beta > 0):
+        return None
+    rho = beta * along
+    base = p - q[:, None] * rho
+    # inliers of the face: the contacts' offset along the line (a spurious contact, with the hand
+    # elsewhere, lies off it)
+    dev = np.abs(base @ along - np.median(base @ along))
+    keep = dev <= max(3.0 * 1.4826 * float(np.median(dev)), 0.01)
+    if np.count_nonzero(keep) < MIN_FACE:
+        return None
+    base = base[keep]
+    # a few contacts across the face, by quantile of where along the face they touched
+    order = np.argsort(base @ np.array([-along[1], along[0]]))
+    pick = order[np.unique(np.linspace(0, len(order) - 1, _FOLLOW_CONTACTS).round().astype(int))]
+    hr = hand_reach(model)
+    starts, stops = base[pick] + now * rho, base[pick] + v1 * rho
+    paths = [hr.path_points(a, c, spacing=0.05) for a, c in zip(starts, stops)]
+    res = hr.solve_many(np.vstack(paths))[1]
+    cuts = np.cumsum([0] + [len(pp) for pp in paths])
+    return float(min(np.max(res[cuts[i]:cuts[i + 1]]) for i in range(len(paths))))
