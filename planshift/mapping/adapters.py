@@ -13,6 +13,7 @@ import numpy as np
 from planshift.mapping.fitting import damped_pinv_solve
 from planshift.mapping.kinematic import KinematicMap
 from planshift.mapping.push import PushMap
+from planshift.validation import finite_vector
 
 MIN_SUPPORT = 5.0  # effective number of nearby pushing steps below which the global fit is used
 
@@ -69,9 +70,10 @@ class GroupMap(PushMap):
 
     def dlower(self, y_low, y_up, dy_up) -> np.ndarray:
         x = np.concatenate([np.ravel(y_low), np.ravel(y_up)])
-        if self.support(x) < MIN_SUPPORT:  # few pushes seen here: the local fit is a guess
+        P, support = self.local_one(x)
+        if support < MIN_SUPPORT:  # few pushes seen here: the local fit is a guess
             return self.dlower_global(dy_up)
-        return self.transform(x, np.ravel(dy_up))
+        return damped_pinv_solve(P, finite_vector(dy_up, self.d_j_, "dy"), self.damping)  # transform's
 
     def dlower_global(self, dy_up) -> np.ndarray:
         """The global robust fit's inverse: for moving a contact far (no local extrapolation)."""

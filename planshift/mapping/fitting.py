@@ -50,6 +50,26 @@ def ridge_gcv(Phi: np.ndarray, Y: np.ndarray, lambdas=None) -> tuple[np.ndarray,
     return W, float(lam)
 
 
+def solve_small(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A⁻¹B for a small symmetric positive definite A (d, d), B (d, …): the planner's and the
+    controller's local fits are 1×1 and 2×2 systems, for which ``np.linalg.solve``'s per-call
+    set-up (~30 µs) is most of the cost; Cramer's rule is exact to rounding for these
+    well-conditioned (ridge-regularised) systems.  Larger systems go to LAPACK."""
+    d = A.shape[0]
+    if d == 1:
+        return B / A[0, 0]
+    if d == 2:
+        a, b, c, e = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+        det = a * e - b * c
+        if det > 1e-12 * (a * e):  # else singular to working precision: LAPACK says so
+            out = np.empty(B.shape)
+            out[0] = e * B[0] - b * B[1]
+            out[1] = a * B[1] - c * B[0]
+            out /= det
+            return out
+    return np.linalg.solve(A, B)
+
+
 def damped_pinv_solve(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
     """Minimum-norm (damped least-squares) solution of J x = e.
 
@@ -57,6 +77,8 @@ def damped_pinv_solve(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarra
     singularity, where it bounds the step instead of letting J⁺ blow up.
     """
     JJ = J @ J.T
+    if JJ.shape == (1, 1):  # one pushed coordinate (a rail): σ_max² is JJ itself
+        return J[0] * (float(e[0]) / (JJ[0, 0] * (1.0 + damping**2) + 1e-300))
     lam2 = (damping**2) * max(float(np.linalg.eigvalsh(JJ)[-1]) if JJ.size else 0.0, 1e-300)
     return J.T @ np.linalg.solve(JJ + lam2 * np.eye(JJ.shape[0]), e)
 

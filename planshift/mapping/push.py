@@ -32,6 +32,7 @@ from planshift.mapping.fitting import (
     FORMAT_VERSION,
     damped_pinv_solve,
     robust_linear,
+    solve_small,
     weighted_median,
 )
 from planshift.validation import finite_matrix, finite_vector
@@ -136,6 +137,8 @@ class PushMap:
         """
         lam = self.prior * self.u2_
         du, dv = self.du_, self.dv_
+        if len(K) == 1:
+            return self._solve_P_one(K[0], lam)[None]
         uu, uv = self._outer_products()
         W = K
         P = None
@@ -147,6 +150,29 @@ class PushMap:
             A = np.einsum("qn,nik->qik", W, uu) + lam * np.eye(self.d_i_)[None]
             B = np.einsum("qn,nij->qij", W, uv) + lam * self.P_global_.T[None]
             P = np.transpose(np.linalg.solve(A, B), (0, 2, 1))
+        return P
+
+    def _solve_P_one(self, k: np.ndarray, lam: float) -> np.ndarray:
+        """:meth:`_solve_P` for one query (the planner's and the controller's): the same fit in
+        plain matrix products, without the batch's (Q, N, ·) einsums and row-wise sorts — a
+        single-query local fit was ~1.3 ms, almost all of it array overhead on ~200 rows."""
+        du, dv = self.du_, self.dv_
+        prior_A = lam * np.eye(self.d_i_)
+        prior_B = lam * self.P_global_.T
+        w = k
+        P = None
+        for it in range(4):
+            if it > 0:
+                r = dv - du @ P.T
+                e = np.sqrt(np.einsum("nj,nj->n", r, r))
+                order = np.argsort(e)
+                cw = np.cumsum(k[order])
+                med = e[order[int(np.searchsorted(cw, 0.5 * cw[-1]))]]  # weighted median, as weighted_median
+                scale = max(1.4826 * float(med), self.scale_)
+                t = np.maximum(1.0 - (e / (4.685 * scale)) ** 2, 0.0)
+                w = k * t * t
+            wdu = du * w[:, None]
+            P = solve_small(wdu.T @ du + prior_A, wdu.T @ dv + prior_B).T
         return P
 
     def _outer_products(self) -> tuple[np.ndarray, np.ndarray]:
@@ -220,6 +246,26 @@ class PushMap:
         dv = finite_vector(dv, self.d_j_, "dv")
         P = self.jacobian(finite_vector(x, self.d_i_ + self.d_j_, "x"))
         return damped_pinv_solve(P, dv, self.damping)
+
+    def local_one(self, x) -> tuple[np.ndarray, float]:
+        """(P(x), support(x)) for one x from one evaluation of the kernel weights: what
+        :meth:`jacobian` and :meth:`support` give, for the caller that needs both (III.11 at
+        the controller's every step and the planner's every via point).
+
+        Raises
+        ------
+        NotFittedError, InvalidInputError
+        """
+        self._require()
+        z = (finite_vector(x, self.d_i_ + self.d_j_, "x") - self.x_mean_) / self.x_scale_
+        if np.isinf(self.bandwidth_):
+            k = np.ones(len(self.Z_))
+            sup = float(len(self.Z_))
+        else:
+            # the expressions of _weights and support: the numbers are theirs bit for bit
+            k = np.exp(-0.5 * ((self.Z_ - z) ** 2).sum(1) / self.bandwidth_**2)
+            sup = float(k.sum())
+        return self._solve_P_one(k, self.prior * self.u2_), sup
 
     def support(self, x) -> float:
         """Kernel weight of the training data at x (effective number of nearby pushing steps)."""

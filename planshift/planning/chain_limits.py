@@ -16,6 +16,7 @@ import numpy as np
 
 from planshift.errors import UnreachableTargetError
 from planshift.learning.reach_chain import hand_reach
+from planshift.quantile import median, percentiles
 
 #: a target this far past where a group was seen stopped, or a pusher past its rail's end, is refused
 STOP_TOL = 0.02
@@ -60,8 +61,9 @@ def _pusher_ends(model, y, chain, goal):
         if np.count_nonzero(match) < MIN_FACE:
             break
         o = off[match, 0]
-        end = end - float(np.median(o))
-        out.append((pusher, end.copy(), float(np.subtract(*np.percentile(o, [90, 10])))))
+        end = end - median(o)
+        p90, p10 = percentiles(o, (90, 10))
+        out.append((pusher, end.copy(), float(np.subtract(p90, p10))))
     return out
 
 

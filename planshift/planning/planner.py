@@ -37,6 +37,7 @@ from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
 from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_past_data, _past_data,
                                              _pusher_ends, _rail_of)
 from planshift.validation import finite_vector
+from planshift.quantile import median, percentiles
 
 
 @dataclass
@@ -241,7 +242,10 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
         # planned push (through the mappings, which may be off) nor the rest of the push on from
         # where the hand was at the farthest push observed (data, at whatever contact it had
         # there) is one the hand can follow
-        miss = min(float(via[0].get("end_outside_reach", 0.0)), _follow_past_data(model, tau, group, y, goal, via[0]))
+        # (the planned push first: when the hand can follow it, the data's rest is not solved)
+        miss = float(via[0].get("end_outside_reach", 0.0))
+        if miss > HAND_TOL:
+            miss = min(miss, _follow_past_data(model, tau, group, y, goal, via[0]))
         if miss > HAND_TOL:
             raise UnreachableTargetError(
                 f"target {_target_text(model.groups[group], goal)} needs the hand {miss:.3g} beyond what the learned "
@@ -393,25 +397,15 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
     """
     y_pushed = y[b.pushed_cols]
     gmap = model.map_between(b.pusher, b.pushed)
-    seen = b.contacts_now(y_pushed, gmap)
-    signs = np.sign(b.contact_dv)
-    match = np.all(signs == np.sign(want), axis=1) if np.any(want) else np.ones(len(seen), bool)
-    if not np.any(match):
-        raise UnreachableTargetError(f"no push in the needed direction was ever observed for group {b.pushed}: "
-                                     "learn with a larger budget", kind="unexplored")
-    n_out = b.push_normal(gmap, np.sign(want) if np.any(want) else signs[match][0])
-    u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
-    straight = np.abs(u @ -n_out) > 0.9 if seen.shape[1] > 1 else np.ones(len(seen), bool)
-    # a face needs a few contacts: with fewer straight ones than MIN_FACE, one spurious step
-    # (a push label under noise with the hand elsewhere) would place the via point alone
-    cand = seen[match & straight] if np.count_nonzero(match & straight) >= MIN_FACE else seen[match]
+    face, n_out = _face(b, gmap, np.sign(want))
+    cand = b.contacts_now(y_pushed, gmap)[face]
     # the middle of the face: on the face line (median along the normal), halfway across the
     # contacts' lateral extent — corners slip, and contacts often cluster near both corners
     if cand.shape[1] == 2:
         lat = np.array([-n_out[1], n_out[0]])
-        c_n = float(np.median(cand @ n_out))
+        c_n = median(cand @ n_out)
         lc = cand @ lat
-        lo, hi = np.percentile(lc, 10), np.percentile(lc, 90)
+        lo, hi = percentiles(lc, (10, 90))
         c_l = 0.5 * (lo + hi)
         # "inside the reachable region" (DESIGN 10): where the pusher ends after the whole
         # push must be a place it has reached; among those, the face's middle
@@ -424,7 +418,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
             best = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total))
         p0, info_reach = best
     else:
-        p0 = np.median(cand, axis=0)
+        p0 = np.array([median(c) for c in cand.T])
         info_reach = 0.0
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
             "direction": np.sign(want).tolist(),
@@ -439,6 +433,44 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         p, info["refined"] = p0, False  # F = 0 is far from every observed contact here: trust the data
     info["contact_quality"] = round(contact_quality(model, b, p, n_out, y), 4)
     return p, info
+
+
+def _face(b, gmap, way: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(which observed contacts make the face, outward push normal) for pushing ``b``'s pushed
+    group the way of the signs ``way`` — all zero: any way, the first observed push's.
+
+    The face is the contacts whose push moved the pushed group that way and pushed straight
+    (pusher motion along the push normal).  None of this depends on where the groups are now,
+    only on the model, so it is computed once per boundary, mapping and direction and kept on
+    ``b`` (like :func:`planshift.planning.approach.free_hand_base`); a refit replaces the
+    contact arrays or the mapping, and with them the cache.
+
+    Raises
+    ------
+    UnreachableTargetError : no push that way was ever observed.
+    """
+    key = tuple(float(v) for v in way)
+    cache = b.__dict__.get("_faces")
+    if cache is None or cache[:3] != (id(b.contact_dv), id(b.contact_du), id(gmap.P_global_)):
+        # ids of the arrays a refit replaces; the arrays are held in the cache, so an id is not reused
+        cache = (id(b.contact_dv), id(b.contact_du), id(gmap.P_global_), {}, (b.contact_dv, b.contact_du, gmap.P_global_))
+        b._faces = cache
+    hit = cache[3].get(key)
+    if hit is None:
+        signs = np.sign(b.contact_dv)
+        any_way = not np.any(way)
+        match = np.ones(len(signs), bool) if any_way else np.all(signs == way, axis=1)
+        if not np.any(match):
+            raise UnreachableTargetError(f"no push in the needed direction was ever observed for group {b.pushed}: "
+                                         "learn with a larger budget", kind="unexplored")
+        n_out = b.push_normal(gmap, signs[match][0] if any_way else way)
+        u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
+        straight = np.abs(u @ -n_out) > 0.9 if b.contact_du.shape[1] > 1 else np.ones(len(signs), bool)
+        # a face needs a few contacts: with fewer straight ones than MIN_FACE, one spurious step
+        # (a push label under noise with the hand elsewhere) would place the via point alone
+        face = match & straight if np.count_nonzero(match & straight) >= MIN_FACE else match
+        hit = cache[3][key] = (face, n_out)
+    return hit
 
 
 def _followable(hr, qs: list, shift: np.ndarray) -> tuple[np.ndarray, float]:
