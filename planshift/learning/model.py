@@ -61,7 +61,7 @@ class Model:
         return self.discovery.groups_
 
     def pusher_of(self, g: int) -> int | None:
-        p = self.discovery.pushers_[g]
+        p = self.discovery.pusher_of(g)
         return None if p is None or p < 0 else int(p)
 
     def pushers(self, h: int) -> list[int]:
@@ -212,7 +212,10 @@ class Model:
         from planshift.planning.approach import free_hand_base
 
         if self.kin is not None and getattr(self.kin, "theta_min_", None) is not None:
-            hand_reach(self)
+            hr = hand_reach(self)
+            # one solve: the KD-tree query and the Gauss–Newton path have first-call costs in the
+            # process (~10 ms measured on a plan after load), which belong to loading, not planning
+            hr.solve_many(hr.points[:1])
         for h in self.pushed_by(0):
             b = self.boundary_between(0, h)
             if b is not None and self.map_between(0, h) is not None:

@@ -103,24 +103,24 @@ class HandReach:
         active = np.arange(len(P))
         for _ in range(iterations):
             e = P[active] - f[active]
-            keep = np.linalg.norm(e, axis=1) >= 1e-7
+            keep = _norms(e) >= 1e-7
             active, e = active[keep], e[keep]
             if not len(active):
                 break
             Ja = J[active]                                             # (N, 2, n)
             A = Ja @ np.transpose(Ja, (0, 2, 1)) + 1e-6 * np.eye(Ja.shape[1])
-            step = np.einsum("kdn,kd->kn", Ja, np.linalg.solve(A, e[..., None])[..., 0])
-            new = np.clip(th[active] + step, self.lo, self.hi)
+            step = np.einsum("kdn,kd->kn", Ja, _solve_spd(A, e))
+            new = np.minimum(np.maximum(th[active] + step, self.lo), self.hi)
             moved = np.max(np.abs(new - th[active]), axis=1) > 1e-9
             th[active] = new
             f_new, J[active] = self._eval(new)
             # a point whose residual no longer changes (by 1e-9) has converged off the map
-            gained = np.abs(np.linalg.norm(e, axis=1) - np.linalg.norm(P[active] - f_new, axis=1)) > 1e-9
+            gained = np.abs(_norms(e) - _norms(P[active] - f_new)) > 1e-9
             f[active] = f_new
             active = active[moved & gained]
         still = np.zeros(len(P), bool)
         still[active] = True
-        return th, np.linalg.norm(P - f, axis=1), still
+        return th, _norms(P - f), still
 
     def _eval(self, th):
         """The kinematic map and its Jacobian (N, 2, n) at θ, without the public methods' input
@@ -147,6 +147,28 @@ class HandReach:
     def path_residual(self, a, b, spacing: float = 0.03) -> float:
         """The largest residual along the segment a → b."""
         return float(np.max(self.solve_many(self.path_points(a, b, spacing))[1]))
+
+
+def _norms(e: np.ndarray) -> np.ndarray:
+    """Row norms of (N, d): ``np.linalg.norm(e, axis=1)``'s value without its dispatch."""
+    return np.sqrt(np.einsum("nd,nd->n", e, e))
+
+
+def _solve_spd(A: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """A_k⁻¹ e_k for a stack of small symmetric positive definite A (N, d, d) and e (N, d).
+
+    The planar hand's d = 2 in closed form (Cramer's rule; A = JJᵀ + 1e-6·I is never singular):
+    the Gauss–Newton steps of a plan are a few stacks of ~10 such systems, and LAPACK's batched
+    solve spent most of its time on set-up.
+    """
+    if A.shape[1] == 2:
+        a, b, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+        det = a * d - b * b
+        out = np.empty(e.shape)
+        out[:, 0] = (d * e[:, 0] - b * e[:, 1]) / det
+        out[:, 1] = (a * e[:, 1] - b * e[:, 0]) / det
+        return out
+    return np.linalg.solve(A, e[..., None])[..., 0]
 
 
 def hand_reach(model) -> HandReach:

@@ -325,8 +325,12 @@ def _trig_features(theta: np.ndarray, deriv: bool):
     """Multilinear trigonometric basis ⊗_k [1, cos θ_k, sin θ_k] and its θ-derivatives."""
     N, n = theta.shape
     c, s = np.cos(theta), np.sin(theta)
-    base = np.stack([np.ones_like(c), c, s], axis=2)       # (N, n, 3)
-    dbase = np.stack([np.zeros_like(c), -s, c], axis=2)    # d/dθ_k of base[:, k]
+    # filled in place rather than np.stack'ed: the planner evaluates this on ~10 points at a
+    # time, where np.stack's argument handling was a fifth of the hand-reach solve
+    base = np.empty((N, n, 3))                             # (N, n, 3): [1, cos, sin]
+    base[..., 0], base[..., 1], base[..., 2] = 1.0, c, s
+    dbase = np.empty((N, n, 3))                            # d/dθ_k of base[:, k]
+    dbase[..., 0], dbase[..., 1], dbase[..., 2] = 0.0, -s, c
     phi = np.ones((N, 1))
     for k in range(n):
         phi = (phi[:, :, None] * base[:, k, None, :]).reshape(N, -1)

@@ -335,6 +335,12 @@ class ModeDiscovery:
         self._ready_struct()
         return [None if p < 0 else int(p) for p in self._structure.pusher]
 
+    def pusher_of(self, g: int) -> int | None:
+        """``pushers_[g]`` without building the whole list (the planner asks it a few dozen times a plan)."""
+        self._ready_struct()
+        p = self._structure.pusher[g]
+        return None if p < 0 else int(p)
+
     @property
     def chain_(self) -> list[tuple[int, int]]:
         self._ready_struct()
