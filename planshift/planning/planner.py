@@ -533,7 +533,18 @@ def _project(model, b, p0, y_pushed, n):
 
     ts = np.linspace(-PROJECT_REACH, PROJECT_REACH, _SCAN_POINTS)
     for scan in range(2):
-        f = F(ts)
+        if scan == 0:
+            # the middle of the grid first: a bracket there is nearer 0 than any outside it, so it
+            # is the whole scan's answer, bit for bit (the same grid points), at a fifth of the kernel
+            # evaluations — the contact a via point starts from is usually close to F = 0
+            mid = slice(_SCAN_POINTS // 2 - _SCAN_POINTS // 10, _SCAN_POINTS // 2 + _SCAN_POINTS // 10 + 1)
+            f = F(ts[mid])
+            if np.any(np.sign(f[:-1]) * np.sign(f[1:]) <= 0):
+                ts = ts[mid]
+            else:
+                f = F(ts)
+        else:
+            f = F(ts)
         at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)  # brackets [t_k, t_k+1] holding a root
         if not len(at):
             raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
