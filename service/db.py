@@ -140,6 +140,7 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
                 raise sqlite3.OperationalError(f"SQLite refused WAL journal mode (got {mode!r})")
             wal[0] = True
         dbapi_conn.execute("PRAGMA synchronous=FULL")
+        _record.info["planshift_sync"] = "FULL"
         dbapi_conn.execute("PRAGMA foreign_keys=ON")
 
     @event.listens_for(engine, "begin")
@@ -152,9 +153,14 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
             # that can be redone (a plan row: the client asks again) may be NORMAL instead: in WAL
             # mode that is still atomic and survives a crash of the process, and only a power loss
             # can take back the last such commits — without the fsync that was most of a plan
-            # request's time.  Set per transaction, so every other write stays FULL.
-            conn.exec_driver_sql("PRAGMA synchronous=NORMAL" if opts.get("planshift_redoable") else
-                                 "PRAGMA synchronous=FULL")
+            # request's time.  Set per transaction, so every other write stays FULL — and only when
+            # it changes (the setting is the connection's; remembered on its pool record): the
+            # PRAGMA through SQLAlchemy was ~0.2 ms of every plan request (issue 13)
+            want = "NORMAL" if opts.get("planshift_redoable") else "FULL"
+            info = conn.connection.info
+            if info.get("planshift_sync") != want:
+                conn.exec_driver_sql(f"PRAGMA synchronous={want}")
+                info["planshift_sync"] = want
         conn.exec_driver_sql("BEGIN" if reading else "BEGIN IMMEDIATE")
 
     return engine

@@ -11,10 +11,19 @@ from service.core import Core
 from service.problems import ServiceError
 from service.settings import Settings, get_settings
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
+async def app_settings(request: Request) -> Settings:
+    """The settings the app was created with (:func:`service.main.create_app`), else the cached
+    environment's.  Read from the app rather than installed as a dependency override: with any
+    override FastAPI re-inspects every dependency's signature on every request (~0.4 ms of a plan
+    request, py-spy, issue 13).  ``async``: nothing here blocks, so no thread-pool hop."""
+    return getattr(request.app.state, "settings", None) or get_settings()
 
 
-def get_core(request: Request) -> Core:
+SettingsDep = Annotated[Settings, Depends(app_settings)]
+
+
+async def get_core(request: Request) -> Core:
+    # async: a plain attribute read, which a sync dependency would send through the thread pool
     return request.app.state.core
 
 
@@ -24,7 +33,7 @@ _bearer = HTTPBearer(auto_error=False, description="Authorization: Bearer <PLANS
 _header = APIKeyHeader(name="X-API-Key", auto_error=False, description="X-API-Key: <PLANSHIFT_API_KEY>")
 
 
-def require_api_key(
+async def require_api_key(
     settings: SettingsDep,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
     header: Annotated[str | None, Security(_header)] = None,

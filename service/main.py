@@ -58,7 +58,7 @@ def create_app(settings: Settings | None = None, core: Core | None = None) -> Fa
 
     app = FastAPI(title="planshift", version=__version__, description=DESCRIPTION, lifespan=lifespan,
                   generate_unique_id_function=lambda route: route.name, redirect_slashes=False)
-    app.dependency_overrides[get_settings] = lambda: settings
+    app.state.settings = settings  # service.deps.app_settings: what the routes' SettingsDep gives
     problems.install(app)
 
     auth = [Depends(require_api_key)] if settings.api_key is not None else []
