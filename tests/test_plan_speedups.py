@@ -16,7 +16,7 @@ import pytest
 
 from planshift.boundary.learned import Boundary
 from planshift.boundary.svm.estimator import BoundarySVM
-from planshift.errors import ModelFormatError, SolverError
+from planshift.errors import ModelFormatError, SolverError, UnreachableTargetError
 from planshift.learning.reach_chain import HAND_TOL, HandReach
 from planshift.mapping.adapters import GroupMap
 from planshift.mapping.kinematic import KinematicMap
@@ -173,3 +173,90 @@ def test_the_nearest_point_of_each_reach_cell_is_the_per_cell_minimum():
         want = [float(np.min(np.linalg.norm(pts - goal, axis=1))) for pts in cells]
         assert _nearest_in_cells(cells, goal) == want
     assert _nearest_in_cells([], np.zeros(2)) == []
+
+
+# -- the one-query paths of issue 13's second plan-speed round ------------------------------------------
+def test_a_one_query_local_fit_is_the_batch_fit_and_dlower_its_inverse():
+    """PushMap's one-query fit (the planner's and controller's) computes what the batch fit computes."""
+    from planshift.mapping.adapters import MIN_SUPPORT
+    from planshift.mapping.fitting import damped_pinv_solve
+
+    rng = np.random.default_rng(4)
+    x = np.column_stack([rng.uniform(0.5, 1.5, 250), rng.uniform(-0.2, 0.2, 250), rng.uniform(0.3, 1.2, 250)])
+    du = rng.normal(0, 0.01, (250, 2))
+    dv = du[:, :1] * (1 + 0.5 * (x[:, 1:2] > 0)) + rng.normal(0, 0.002, (250, 1))  # outliers for the reweighting
+    gm = GroupMap(bandwidths=(0.3,)).fit(x, du, dv)
+    q = x[:20] + rng.normal(0, 0.05, (20, 3))
+    Zq = (q - gm.x_mean_) / gm.x_scale_
+    batch = gm._solve_P(gm._weights(np.vstack([Zq, Zq[:1]]), gm.bandwidth_))[:-1]  # Q > 1: the batch path
+    for k in range(20):
+        P, support = gm.local_one(q[k])
+        assert np.max(np.abs(P - batch[k])) < 1e-12
+        assert support == gm.support(q[k])
+        dy = np.array([0.01])
+        want = gm.dlower_global(dy) if support < MIN_SUPPORT else damped_pinv_solve(batch[k], dy, gm.damping)
+        assert np.max(np.abs(gm.dlower(q[k, :2], q[k, 2:], dy) - want)) < 1e-12
+
+
+def test_median_and_percentiles_are_numpys_bit_for_bit():
+    from planshift.quantile import median, percentiles
+
+    rng = np.random.default_rng(5)
+    for n in list(range(1, 12)) + [100, 101, 257]:
+        for _ in range(20):
+            x = np.round(rng.normal(size=n), int(rng.integers(1, 6)))  # ties and exact halves
+            assert median(x) == float(np.median(x))
+            qs = (1, 5, 10, 50, 90, 95, 99)
+            assert percentiles(x, qs) == [float(np.percentile(x, q)) for q in qs]
+
+
+def _full_scan(b, p0, rest, n):
+    """The via-point projection as it was: the whole 41-point grid, then 41 points in its bracket."""
+    def F(t):
+        return b.svm.decision_function(np.column_stack([p0[None, :] + t[:, None] * n[None, :], np.tile(rest, (len(t), 1))]))
+    ts = np.linspace(-0.1, 0.1, 41)
+    for scan in range(2):
+        f = F(ts)
+        at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)
+        if not len(at):
+            return None
+        k = int(at[np.argmin(np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])))])
+        if scan == 0:
+            ts = np.linspace(ts[k], ts[k + 1], 41)
+    f0, f1 = float(f[k]), float(f[k + 1])
+    t = ts[k] if f0 == f1 else ts[k] + (ts[k + 1] - ts[k]) * f0 / (f0 - f1)
+    return p0 + float(t) * n
+
+
+def test_the_projection_scanning_the_middle_first_answers_as_the_full_scan(slab):
+    """Roots near the contact (the middle of the grid decides) and far from it (the whole grid does)."""
+    n = np.array([1.0, 0.0])
+    for x0 in np.linspace(-0.2, 0.2, 41):
+        p0 = np.array([x0, 0.01])
+        ref = _full_scan(slab, p0, np.array([0.5]), n)
+        if ref is None:
+            with pytest.raises(SolverError):
+                _project(None, slab, p0, np.array([0.5]), n)
+        else:
+            assert np.array_equal(_project(None, slab, p0, np.array([0.5]), n), ref), x0
+
+
+def test_the_face_a_via_point_pushes_follows_a_refit_of_the_contacts(paper_model):
+    from planshift.learning.model import Model
+    from planshift.planning.planner import _face
+
+    m = Model.from_bytes(paper_model.to_bytes())
+    b, gm = m.boundary_between(0, 1), m.map_between(0, 1)
+    way = np.sign(b.contact_dv[0])
+    face, n_out = _face(m, b, gm, way)
+    assert face.any() and np.all(np.sign(b.contact_dv[face]) == way)
+    # the contacts refitted (set_contacts replaces the arrays): every push the other way now
+    y_prev = np.zeros((len(b.contact_x), len(m.scene.observation_labels())))
+    y = y_prev.copy()
+    y[:, b.pusher_cols] = b.contact_x[:, :len(b.pusher_cols)]
+    y[:, b.pushed_cols] = b.contact_x[:, len(b.pusher_cols):]
+    y_prev[:, b.pusher_cols] = y[:, b.pusher_cols] - b.contact_du
+    y_prev[:, b.pushed_cols] = y[:, b.pushed_cols] + np.abs(b.contact_dv) * way  # moved against `way`
+    b.set_contacts(y_prev, y)
+    with pytest.raises(UnreachableTargetError):
+        _face(m, b, gm, way)
