@@ -78,27 +78,31 @@ class HandReach:
         on the learned map, started from the nearest sample of the joint range, and for
         the points left outside from the next nearest ones (a bound can stall one start)."""
         P = np.atleast_2d(np.asarray(points, float))
-        _, idx = self.tree.query(P, k=4)
-        th, r, moving = self._gauss_newton(P, self.theta[idx[:, 0]], iterations)
-        for k in range(1, idx.shape[1]):
+        _, first = self.tree.query(P, k=1)
+        th, r, moving = self._gauss_newton(P, first, iterations)
+        idx = None
+        for k in range(1, 4):
             # a point left outside is started again only where a bound held it or it was still
             # improving: one that came to rest inside the range is at the nearest the map gets
             held = np.any((th <= self.lo + 1e-9) | (th >= self.hi - 1e-9), axis=1) | moving
             bad = np.flatnonzero((r > HAND_TOL) & held)
             if not len(bad):
                 break
-            th2, r2, mv2 = self._gauss_newton(P[bad], self.theta[idx[bad, k]], iterations)
+            if idx is None:  # the next nearest samples, asked for only when a point needs them
+                idx = self.tree.query(P, k=4)[1]
+            th2, r2, mv2 = self._gauss_newton(P[bad], idx[bad, k], iterations)
             better = r2 < r[bad]
             th[bad[better]], r[bad[better]], moving[bad[better]] = th2[better], r2[better], mv2[better]
         return th, r
 
-    def _gauss_newton(self, P, th, iterations):
+    def _gauss_newton(self, P, start, iterations):
         """Projected damped Gauss–Newton, each point on its own: a point stops once it is on
         the map (residual < 1e-7), its step is below 1e-9 rad or its residual stops changing
         (a bound or the edge of the reach holds it), so one far point does not keep the
         others iterating.  The map and its Jacobian come from one evaluation of the basis
-        per iteration.  Returns (θ, residual, still improving after ``iterations``)."""
-        th = th.copy()
+        per iteration; it starts at the samples ``start`` (indices).  Returns (θ, residual, still
+        improving after ``iterations``)."""
+        th = self.theta[start]  # fancy indexing: a copy
         f, J = self._eval(th)
         active = np.arange(len(P))
         for _ in range(iterations):
