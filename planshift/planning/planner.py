@@ -437,8 +437,16 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         info.update({"refined": False, "solver": exc.status})
     if np.linalg.norm(p - p0) > 2 * model.settings.reach_radius:
         p, info["refined"] = p0, False  # F = 0 is far from every observed contact here: trust the data
+    elif b.pusher == 0 and info.get("refined") and _out_of_reach(model, p, p0):
+        p, info["refined"] = p0, False  # F = 0 lies past the hand's reach where the contacts do not
     info["contact_quality"] = round(contact_quality(model, b, p, n_out, y), 4)
     return p, info
+
+
+def _out_of_reach(model, p, p0) -> bool:
+    """Is the projected via point ``p`` out of the hand's reach while the contact ``p0`` it came from is not?"""
+    r = hand_reach(model).solve_many(np.array([p, p0]))[1]
+    return bool(r[0] > HAND_TOL >= r[1])
 
 
 def _followable(hr, qs: list, shift: np.ndarray) -> tuple[np.ndarray, float]:
