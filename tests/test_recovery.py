@@ -8,10 +8,12 @@
 * a route whose staging point lies in another object's polygon still goes around the box, and
   a staging point in a gap between two objects comes in closer rather than lie in the other;
 * a hand held in a corner of the observed joint range goes around in joint space
-  (:class:`planshift.planning.controller.Controller`), on family scene 16 where it gave up.
+  (:class:`planshift.planning.controller.Controller`), on family scene 16 where it gave up;
+* a via point whose SVM boundary lies out of the hand's reach, where the contacts do not, stays on
+  the contacts (family scene 33, where it gave up).
 
 The first three use the shared paper model (a copy where it is changed); the rest learn family scene
-16 once, where these targets gave up before (the gap cases need the staging and route rules).
+16 (or 33) once, where these targets gave up before (the gap cases need the staging and route rules).
 """
 from __future__ import annotations
 
@@ -136,4 +138,30 @@ def test_targets_behind_a_gap_between_two_objects_are_reached(scene16, episode, 
     push of object2 (its staging point lay in object1's polygon): both gave up on unplanned
     transitions (issue 12)."""
     ctl, r, err = _drive(*scene16, episode, true_index, q)
+    assert r["success"] and err <= 0.01, r.get("reason")
+
+
+@pytest.fixture(scope="module")
+def scene33():
+    """Family scene 33 (2 joints, two discs and a box, noise 0) learned with seed 33."""
+    import planshift
+
+    scene = planshift.random_scene(33)
+    return scene, planshift.learn(scene, seed=33)
+
+
+def test_a_via_point_whose_boundary_lies_out_of_reach_keeps_the_contact(scene33):
+    """Episode 33005, object1 (a disc) pushed back 0.07: the SVM's F = 0 along the push normal lay 0.08
+    past the contacts' face — out of the hand's reach and inside object2, 1 mm past the gap — and the
+    hand bumped object2 on every approach until it gave up.  The via point stays on the contacts."""
+    import planshift
+    from planshift.learning.reach_chain import HAND_TOL, hand_reach
+
+    scene, model = scene33
+    obs = World(scene).reset(seed=33005)
+    perm = list(scene.observation.permutation)
+    p = planshift.plan(model, observation=obs.y, joints=obs.theta, target={perm.index(2): 1.0821})
+    point = np.asarray(p.via_points[0]["point"])
+    assert hand_reach(model).residual(point) <= HAND_TOL, point
+    ctl, r, err = _drive(scene, model, 33005, 2, 1.0821)
     assert r["success"] and err <= 0.01, r.get("reason")
