@@ -6,7 +6,8 @@ the target came no closer over the last 4 recoveries").  The controller (plannin
 
 * measures how much of the commanded push the object makes (the push's gain, >= 1),
 * near the target commands a BRAKE-th of the distance left over that gain, and
-* caps the hand's step there, which contact keeping would otherwise grow into a catch-up.
+* caps the hand's step there, which contact keeping would otherwise grow into a catch-up
+(planning/braking.py).
 
 The unit tests use the shared paper model; the last learns family scene 36 once (~11 s CPU), where
 the target of episode 36007 was overshot by 0.013 before.
@@ -17,8 +18,8 @@ import numpy as np
 import pytest
 
 from planshift.mapping.chain import StepResult
-from planshift.planning import controller as ctl_mod
-from planshift.planning.controller import BRAKE, CATCH_UP, GAIN_WINDOW, Controller
+from planshift.planning.braking import BRAKE, CATCH_UP, GAIN_WINDOW
+from planshift.planning.controller import Controller
 from planshift.planning.planner import plan
 from planshift.world.simulator import World
 
@@ -35,32 +36,31 @@ def box_push(paper_model):
 
 
 def test_a_push_slows_down_in_proportion_to_the_distance_left(box_push):
-    m, p, obs = box_push
+    m, p, _ = box_push
     ctl = Controller(m, p)
     beta = ctl.object_step
-    d = np.array([1.0])
-    assert ctl._braked(obs.y, d, 10 * beta, beta) == pytest.approx(beta)  # far: Alg. II (c)-i's β
-    assert ctl._braked(obs.y, d, 0.02, beta) == pytest.approx(0.02 / BRAKE)
-    ctl._push_gain = 2.0  # the object makes twice what is asked: ask half as much
-    assert ctl._braked(obs.y, d, 0.02, beta) == pytest.approx(0.02 / (2.0 * BRAKE))
+    assert ctl.push.length(10 * beta, beta) == pytest.approx(beta)  # far: Alg. II (c)-i's β
+    assert ctl.push.length(0.02, beta) == pytest.approx(0.02 / BRAKE)
+    ctl.push.gain_ = 2.0  # the object makes twice what is asked: ask half as much
+    assert ctl.push.length(0.02, beta) == pytest.approx(0.02 / (2.0 * BRAKE))
     assert Controller(m, p, speed=1.6).brake is False  # learning's frontier pushes: no brake
 
 
 def test_the_push_gain_is_what_the_object_made_of_what_was_asked(box_push):
-    m, p, obs = box_push
+    m, p, _ = box_push
     ctl = Controller(m, p)
     u = np.array([1.0])
     ask = ctl.object_step
     # GAIN_WINDOW steps of `ask` each, the object seen 1.5 times as far on
-    ctl._push_log = [(ask, np.array([1.5 * ask * k]), u) for k in range(GAIN_WINDOW + 1)]
-    assert ctl._gain() == pytest.approx(1.5)
+    ctl.push.log = [(ask, np.array([1.5 * ask * k]), u) for k in range(GAIN_WINDOW + 1)]
+    assert ctl.push.gain() == pytest.approx(1.5)
     # steps too short to measure (the braked ones near the target) keep the gain measured before
-    ctl._push_log = [(0.1 * ask, np.array([5.0 * ask * k]), u) for k in range(GAIN_WINDOW + 1)]
-    assert ctl._gain() == pytest.approx(1.5)
+    ctl.push.log = [(0.1 * ask, np.array([5.0 * ask * k]), u) for k in range(GAIN_WINDOW + 1)]
+    assert ctl.push.gain() == pytest.approx(1.5)
     # an object that lags is not pushed harder: the gain is at least 1
-    ctl._push_gain = 1.0
-    ctl._push_log = [(ask, np.array([0.5 * ask * k]), u) for k in range(GAIN_WINDOW + 1)]
-    assert ctl._gain() == pytest.approx(1.0)
+    ctl.push.gain_ = 1.0
+    ctl.push.log = [(ask, np.array([0.5 * ask * k]), u) for k in range(GAIN_WINDOW + 1)]
+    assert ctl.push.gain() == pytest.approx(1.0)
 
 
 def test_a_braked_push_caps_the_hand_catch_up(box_push):
@@ -71,12 +71,12 @@ def test_a_braked_push_caps_the_hand_catch_up(box_push):
     need = m.map_between(0, 1).dlower_global(step)
     hand_dir = need / np.linalg.norm(need)
     big = m.kin.dtheta(obs.theta, 0.04 * hand_dir, max_step=1.0)
-    r = ctl._capped(obs.theta, StepResult(dtheta=big, dy={0: 0.04 * hand_dir, 1: step}, kept=True), step)
+    r = ctl.push.cap(ctl.chain, obs.theta, StepResult(dtheta=big, dy={0: 0.04 * hand_dir, 1: step}, kept=True), step)
     moved = np.linalg.norm(m.kin.predict(obs.theta + r.dtheta) - m.kin.predict(obs.theta))
     assert moved == pytest.approx(CATCH_UP * np.linalg.norm(need), rel=0.05)
     assert np.allclose(r.dtheta / np.linalg.norm(r.dtheta), big / np.linalg.norm(big))  # direction kept
     small = m.kin.dtheta(obs.theta, 0.5 * need, max_step=1.0)
-    r2 = ctl._capped(obs.theta, StepResult(dtheta=small, dy={0: 0.5 * need, 1: step}, kept=True), step)
+    r2 = ctl.push.cap(ctl.chain, obs.theta, StepResult(dtheta=small, dy={0: 0.5 * need, 1: step}, kept=True), step)
     assert np.array_equal(r2.dtheta, small)  # within the cap: untouched
 
 
@@ -108,4 +108,4 @@ def test_a_far_push_under_noise_stops_on_its_target(scene36):
     speed the hand ran 2 cm a step into the box and left it 0.013 past the target, out of tolerance."""
     ctl, r, err = _drive(*scene36, 36007, 2, 0.9823)
     assert r["success"] and err <= 0.01, (r.get("reason"), err)
-    assert ctl._push_gain > 1.0  # the push made more than was asked: that is what is braked for
+    assert ctl.push.gain_ > 1.0  # the push made more than was asked: that is what is braked for

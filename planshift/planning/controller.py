@@ -20,6 +20,10 @@ re-plans from the current observation, which approaches again from outside and a
 the objects.  There is no fixed number of re-plans: it gives up, with the reason, when
 the step budget is spent or when several recoveries in a row brought the target no closer.
 
+Braking (ours).  Near the target a push slows down in proportion to the distance left and
+to what the object is seen to make of the commanded push, the hand's catch-up capped
+(:mod:`planshift.planning.braking`): a one-way push past its target is final.
+
 Going around in joint space (ours).  A straight hand step through III.11 can stall where a
 joint sits at the end of its observed range: the hand is then held in a corner of the joint
 range although the waypoint is reachable in another posture.  When a commanded hand step is
@@ -33,6 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from planshift.planning.approach import obstacles, route, staging_point
+from planshift.planning.braking import PushBrake
 from planshift.errors import UnreachableTargetError
 from planshift.mapping.chain import ChainMotion
 from planshift.planning.monitor import MotionMonitor, TargetFilter
@@ -43,9 +48,6 @@ BACKOFF = 0.06      # how far the hand backs off before it re-plans
 MAX_FUTILE = 4      # recoveries in a row that bring the target no closer, before giving up
 TOUCH_TRAVEL = 0.15  # the hand moves at most this far past the via point waiting for the object to move
 BLOCKED = 0.25      # a hand step realising less than this share of the commanded one is blocked
-BRAKE = 3.0         # near the target a push step is at most this fraction's inverse of the distance left
-CATCH_UP = 1.5      # a braked push moves the hand at most this many times the push's own need
-GAIN_WINDOW = 3     # push steps over which the realised share of the commanded push is measured
 
 
 class Controller:
@@ -58,7 +60,7 @@ class Controller:
     max_steps : give-up bound on control steps.
     max_replans : an optional fixed bound on re-plans (None: recoveries end when futile).
     speed : factor on the steps β of the model's settings (learning's frontier pushes go faster).
-    brake : slow a push down near its target (:meth:`_braked`).  Default: unless ``speed`` > 1 —
+    brake : slow a push down near its target (:mod:`planshift.planning.braking`).  Default: unless ``speed`` > 1 —
         learning's frontier pushes aim past the data, where an overshoot is no harm.
     """
 
@@ -80,9 +82,7 @@ class Controller:
         self._futile, self._best_error = 0, np.inf
         self._jgoal = None        # (waypoint, posture): going around in joint space toward it
         self.detours = 0          # joint-space detours begun
-        self._push_log: list = []  # (commanded push along the target, reading, direction) of the last push steps
-        self._push_gain = 1.0      # the realised share of the commanded push (_gain)
-        self._push_size = self.object_step  # the length of the last push step commanded (_braked)
+        self.push = PushBrake(model, self.object_step)
         self._reset_stage()
 
     # -- state -----------------------------------------------------------------------------
@@ -94,7 +94,7 @@ class Controller:
         self.anchors: dict = {}
         self.best, self.since, self.unseen, self.touch_travel = np.inf, 0, 0, 0.0
         self._jgoal = None
-        self._push_log, self._push_gain, self._push_size = [], 1.0, self.object_step
+        self.push.reset()
         if len(self.chain) == 1:
             self.sub = "target"
 
@@ -168,8 +168,7 @@ class Controller:
             "futile": self._futile, "best_error": num(self._best_error),
             "jgoal": None if self._jgoal is None else [arr(self._jgoal[0]), arr(self._jgoal[1])],
             "detours": self.detours,
-            "push_log": [[float(c), arr(v), arr(u)] for c, v, u in self._push_log],
-            "push_gain": float(self._push_gain), "push_size": float(self._push_size),
+            "push": self.push.to_state(),
         }
 
     @classmethod
@@ -207,9 +206,7 @@ class Controller:
         ctl._futile = int(state["futile"])
         ctl._best_error = np.inf if state["best_error"] is None else float(state["best_error"])
         ctl.detours = int(state.get("detours", 0))
-        ctl._push_log = [(float(c), arr(v), arr(u)) for c, v, u in state.get("push_log", [])]
-        ctl._push_gain = float(state.get("push_gain", 1.0))
-        ctl._push_size = float(state.get("push_size", ctl.object_step))
+        ctl.push.load_state(state.get("push"))
         if state.get("jgoal") is not None:
             ctl._jgoal = (arr(state["jgoal"][0]), arr(state["jgoal"][1]))
         return ctl
@@ -303,7 +300,7 @@ class Controller:
             else:
                 self.unseen += 1
                 # a braked push near the target is slower, so it may go unseen longer
-                if self.unseen >= self.monitor.patience(min(self.object_step, self._push_size)):
+                if self.unseen >= self.monitor.patience(min(self.object_step, self.push.size)):
                     n = self.plan.via_points[0]["normal"] if self.plan.via_points else None
                     return self._recover(y, "the planned mode was lost", away=n)
         # progress watchdog
@@ -350,8 +347,7 @@ class Controller:
                 dist = float(np.linalg.norm(d))
             size = min(beta, dist)  # Alg. II (c)-i
             if tip != 0 and tip == self.plan.group and self.brake:
-                size = self._braked(y, d, dist, beta)
-                self._push_size = size
+                size = self.push.length(dist, beta)
             step = d / max(dist, 1e-12) * size
             if tip == 0 and self._jgoal is not None:
                 dth = self._around(y, theta, ytip + d, step, None)
@@ -361,17 +357,17 @@ class Controller:
             r = self.motion.step(y, theta, tip, step, anchors=self.anchors, chain=self.chain,
                                  allow_touch=self._in_the_way(y, tip, ytip + d) if tip != 0 else frozenset())
             if tip != 0 and tip == self.plan.group and self.brake and size < beta:
-                r = self._capped(theta, r, step)
+                r = self.push.cap(self.chain, theta, r, step)
             if tip == 0:
                 dth = self._around(y, theta, ytip + d, step, r.dtheta)
                 if dth is not None:
                     self._cmd = m.kin.predict(theta + dth) - m.kin.predict(theta)
                     return dth
             if tip == self.plan.group:
-                self._cmd = r.dy[tip] * (self._gain() if self.brake else 1.0)  # what the push is seen to make of it
+                self._cmd = r.dy[tip] * (self.push.gain() if self.brake else 1.0)  # what the push is seen to make of it
                 if tip != 0 and self.brake:
                     u = d / max(dist, 1e-12)
-                    self._push_log = (self._push_log + [(float(r.dy[tip] @ u), y[m.groups[tip]].copy(), u)])[-GAIN_WINDOW - 1:]
+                    self.push.record(float(r.dy[tip] @ u), y[m.groups[tip]], u)
             return r.dtheta
         v = self.plan.via_points[k]
         b = m.boundary_between(tip, chain[k + 1])
@@ -408,57 +404,6 @@ class Controller:
         self.touch_travel += 0.5 * beta
         return self.motion.step(y, theta, tip, -0.5 * beta * self._touch_n, chain=self.chain,
                                 allow_touch=frozenset({chain[k + 1]}), anchors=self.anchors).dtheta
-
-    def _gain(self) -> float:
-        """How much of the commanded push the pushed group was seen to make over the last
-        GAIN_WINDOW push steps (>= 1; 1 until measured).
-
-        III.11 realises a push through the learned mappings; near the edge of the arm's reach,
-        or with a contact off the mapping's, the object moves more than asked (family scenes
-        20, 30: 1.4-1.6 times) — and an object pushed past its target cannot be pulled back.
-        """
-        log = self._push_log
-        if len(log) == GAIN_WINDOW + 1:
-            asked = sum(c for c, _, _ in log[:-1])
-            # measured only over a push long enough to stand out of the noise (then kept: the
-            # braked steps near the target are too short to measure it again)
-            if asked >= self.object_step:
-                made = float((log[-1][1] - log[0][1]) @ log[-1][2])
-                self._push_gain = float(np.clip(made / asked, 1.0, 4.0))
-        return self._push_gain
-
-    def _braked(self, y, d, dist: float, beta: float) -> float:
-        """The length of the next push step toward the target: β, but near the target a
-        BRAKE-th of the remaining distance, over the push's measured gain.
-
-        A pushed object keeps moving a little when the push slows (the simulated rail
-        damps it to rest over a step or two: about half a step's motion), and it answers a
-        slower command a step late; an overshoot in a one-way push is final.  Slowing down
-        in proportion to the distance left keeps the coast a fraction of it; from β·BRAKE
-        out it costs ~log(β·BRAKE/tol)/log(BRAKE/(BRAKE−1)) steps more (about 7)."""
-        return float(min(beta, dist / (BRAKE * self._gain())))
-
-    def _capped(self, theta, r, step):
-        """The braked push step with the hand's motion capped near what the push needs.
-
-        III.11's contact keeping may add to the hand's step whatever it takes to reach the
-        learned contact (keep_mode), and where the object ran ahead of the hand that is a
-        catch-up of centimetres: the hand arrives at speed and knocks the object past the
-        target (family scene 36: 0.037 of hand motion for a 0.005 push).  While braking, the
-        hand moves at most CATCH_UP times what the mappings' global fits carry the
-        commanded push down the chain to (the whole Δθ shrunk so, its direction kept).
-        """
-        m = self.model
-        need = np.asarray(step, float)
-        for lower, upper in zip(self.chain[-2::-1], self.chain[:0:-1]):
-            need = m.map_between(lower, upper).dlower_global(need)
-        dth = np.asarray(r.dtheta, float)
-        moved = float(np.linalg.norm(m.kin.predict(theta + dth) - m.kin.predict(theta)))
-        cap = CATCH_UP * float(np.linalg.norm(need))
-        if moved <= cap or moved < 1e-12:
-            return r
-        f = cap / moved
-        return type(r)(dtheta=dth * f, dy={g: np.asarray(v) * f for g, v in r.dy.items()}, kept=r.kept)
 
     def _around(self, y, theta, way, step, dtheta, *, fallback=None):
         """The joint step going around toward ``way`` in joint space, or ``fallback``.
