@@ -20,6 +20,10 @@ re-plans from the current observation, which approaches again from outside and a
 the objects.  There is no fixed number of re-plans: it gives up, with the reason, when
 the step budget is spent or when several recoveries in a row brought the target no closer.
 
+Braking (ours).  Near the target a push slows down in proportion to the distance left and
+to what the object is seen to make of the commanded push, the hand's catch-up capped
+(:mod:`planshift.planning.braking`): a one-way push past its target is final.
+
 Going around in joint space (ours).  A straight hand step through III.11 can stall where a
 joint sits at the end of its observed range: the hand is then held in a corner of the joint
 range although the waypoint is reachable in another posture.  When a commanded hand step is
@@ -33,6 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from planshift.planning.approach import obstacles, route, staging_point
+from planshift.planning.braking import PushBrake
 from planshift.errors import UnreachableTargetError
 from planshift.mapping.chain import ChainMotion
 from planshift.planning.monitor import MotionMonitor, TargetFilter
@@ -55,11 +60,14 @@ class Controller:
     max_steps : give-up bound on control steps.
     max_replans : an optional fixed bound on re-plans (None: recoveries end when futile).
     speed : factor on the steps β of the model's settings (learning's frontier pushes go faster).
+    brake : slow a push down near its target (:mod:`planshift.planning.braking`).  Default: unless ``speed`` > 1 —
+        learning's frontier pushes aim past the data, where an overshoot is no harm.
     """
 
     def __init__(self, model, plan: Plan, *, tol: float = 0.004, max_steps: int = 600,
-                 max_replans: int | None = None, speed: float = 1.0) -> None:
+                 max_replans: int | None = None, speed: float = 1.0, brake: bool | None = None) -> None:
         self.model, self.plan = model, plan
+        self.brake = speed <= 1.0 if brake is None else bool(brake)
         self.tol, self.max_steps, self.max_replans = tol, max_steps, max_replans
         st = model.settings
         self.hand_step, self.object_step = speed * st.hand_step, speed * st.object_step
@@ -74,6 +82,7 @@ class Controller:
         self._futile, self._best_error = 0, np.inf
         self._jgoal = None        # (waypoint, posture): going around in joint space toward it
         self.detours = 0          # joint-space detours begun
+        self.push = PushBrake(model, self.object_step)
         self._reset_stage()
 
     # -- state -----------------------------------------------------------------------------
@@ -85,6 +94,7 @@ class Controller:
         self.anchors: dict = {}
         self.best, self.since, self.unseen, self.touch_travel = np.inf, 0, 0, 0.0
         self._jgoal = None
+        self.push.reset()
         if len(self.chain) == 1:
             self.sub = "target"
 
@@ -158,6 +168,7 @@ class Controller:
             "futile": self._futile, "best_error": num(self._best_error),
             "jgoal": None if self._jgoal is None else [arr(self._jgoal[0]), arr(self._jgoal[1])],
             "detours": self.detours,
+            "push": self.push.to_state(),
         }
 
     @classmethod
@@ -195,6 +206,7 @@ class Controller:
         ctl._futile = int(state["futile"])
         ctl._best_error = np.inf if state["best_error"] is None else float(state["best_error"])
         ctl.detours = int(state.get("detours", 0))
+        ctl.push.load_state(state.get("push"))
         if state.get("jgoal") is not None:
             ctl._jgoal = (arr(state["jgoal"][0]), arr(state["jgoal"][1]))
         return ctl
@@ -287,7 +299,8 @@ class Controller:
                 self.unseen = 0
             else:
                 self.unseen += 1
-                if self.unseen >= self.monitor.patience(self.object_step):
+                # a braked push near the target is slower, so it may go unseen longer
+                if self.unseen >= self.monitor.patience(min(self.object_step, self.push.size)):
                     n = self.plan.via_points[0]["normal"] if self.plan.via_points else None
                     return self._recover(y, "the planned mode was lost", away=n)
         # progress watchdog
@@ -332,7 +345,10 @@ class Controller:
                     self.ways = self.ways[1:]
                 d = self.ways[0] - ytip
                 dist = float(np.linalg.norm(d))
-            step = d / max(dist, 1e-12) * min(beta, dist)  # Alg. II (c)-i
+            size = min(beta, dist)  # Alg. II (c)-i
+            if tip != 0 and tip == self.plan.group and self.brake:
+                size = self.push.length(dist, beta)
+            step = d / max(dist, 1e-12) * size
             if tip == 0 and self._jgoal is not None:
                 dth = self._around(y, theta, ytip + d, step, None)
                 if dth is not None:  # the filter's motion model: where the kinematics puts the hand
@@ -340,13 +356,18 @@ class Controller:
                     return dth
             r = self.motion.step(y, theta, tip, step, anchors=self.anchors, chain=self.chain,
                                  allow_touch=self._in_the_way(y, tip, ytip + d) if tip != 0 else frozenset())
+            if tip != 0 and tip == self.plan.group and self.brake and size < beta:
+                r = self.push.cap(self.chain, theta, r, step)
             if tip == 0:
                 dth = self._around(y, theta, ytip + d, step, r.dtheta)
                 if dth is not None:
                     self._cmd = m.kin.predict(theta + dth) - m.kin.predict(theta)
                     return dth
             if tip == self.plan.group:
-                self._cmd = r.dy[tip]
+                self._cmd = r.dy[tip] * (self.push.gain() if self.brake else 1.0)  # what the push is seen to make of it
+                if tip != 0 and self.brake:
+                    u = d / max(dist, 1e-12)
+                    self.push.record(float(r.dy[tip] @ u), y[m.groups[tip]], u)
             return r.dtheta
         v = self.plan.via_points[k]
         b = m.boundary_between(tip, chain[k + 1])
