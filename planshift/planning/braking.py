@@ -61,14 +61,19 @@ class PushBrake:
                 self.gain_ = float(np.clip(made / asked, 1.0, 4.0))
         return self.gain_
 
-    def length(self, dist: float, beta: float) -> float:
+    def length(self, dist: float, beta: float, finish: float = 0.0) -> float:
         """The length of the next push step toward a target ``dist`` away: β, but near the
-        target a BRAKE-th of the distance left over the gain.
+        target a BRAKE-th of the distance left over the gain — and within ``finish`` of it the
+        whole distance left over the gain.
 
         Slowing down in proportion to the distance left keeps the coast a fraction of it; from
-        β·BRAKE out it costs ~log(β·BRAKE/tol)/log(BRAKE/(BRAKE−1)) steps more (about 7).
+        β·BRAKE out it costs ~log(β·BRAKE/tol)/log(BRAKE/(BRAKE−1)) steps more (about 7).  The
+        last step is taken whole: braked all the way, a push crawls up to the controller's
+        tolerance and stops just inside it (paper T2's median final error went from 2e-5 to
+        0.0038 of a 0.004 tolerance); a step this short coasts a fraction of itself.
         """
-        self.size = float(min(beta, dist / (BRAKE * self.gain())))
+        g = self.gain()
+        self.size = float(min(beta, dist / g if dist <= finish else dist / (BRAKE * g)))
         return self.size
 
     def cap(self, chain, theta, r, step):

@@ -347,7 +347,7 @@ class Controller:
                 dist = float(np.linalg.norm(d))
             size = min(beta, dist)  # Alg. II (c)-i
             if tip != 0 and tip == self.plan.group and self.brake:
-                size = self.push.length(dist, beta)
+                size = self.push.length(dist, beta, finish=2 * self.tol)
             step = d / max(dist, 1e-12) * size
             if tip == 0 and self._jgoal is not None:
                 dth = self._around(y, theta, ytip + d, step, None)
