@@ -124,7 +124,9 @@ def get_model(seed: int, *, fresh: bool = False, noise: float | None = None, bud
     with stdout_to_stderr():  # stdout is for the JSON lines only
         model = learn(paper_scene(noise), seed=seed, budget=scaled_budget(budget_scale))
     model.save(path)
-    return model, time.perf_counter() - t0, False
+    # read back: the first plan is then always on a freshly loaded model (what plan_cpu_ms_cold says),
+    # whether the model was cached or learned in this run
+    return Model.load(path), time.perf_counter() - t0, False
 
 
 # -- targets -------------------------------------------------------------------------------------------
