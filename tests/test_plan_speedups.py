@@ -153,7 +153,7 @@ def test_the_via_points_candidate_search_is_the_full_search_solving_only_the_mid
     }
     for name, (qs, shift) in cases.items():
         solved.clear()
-        got = _followable(hr, qs, shift)
+        got = _followable(hr, qs, shift)  # (candidate, residual, None)
         n_new = sum(solved)
         want = _full_search(hr, qs, shift)
         assert np.array_equal(got[0], want[0]) and got[1] == want[1], name

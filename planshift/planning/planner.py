@@ -416,25 +416,32 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         # is the best; if none can, the one that misses least
         lats = sorted(np.linspace(lo, hi, 9), key=lambda v: abs(v - c_l))
         qs = [c_n * n_out + v * lat for v in lats]
-        best = (qs[0], 0.0)
+        p0, info_reach, first = qs[0], 0.0, None
         if pushed_total is not None and b.pusher == 0:
-            best = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total))
-        p0, info_reach = best
+            # the middle candidate usually passes: its projection is solved for the hand's reach in
+            # the same call as its push (each point on its own, so no residual changes), which saves
+            # the reach solve of _out_of_reach below
+            first = _projected(model, b, qs[0], y_pushed, n_out)
+            p0, info_reach, r_first = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total),
+                                                  also=first if isinstance(first, np.ndarray) else None)
+            if r_first is None:
+                first = None  # the middle's push did not pass: the one chosen is projected below
     else:
-        p0 = np.array([median(c) for c in cand.T])
-        info_reach = 0.0
+        p0, info_reach, first = np.array([median(c) for c in cand.T]), 0.0, None
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
             "direction": np.sign(want).tolist(),
             "contacts": int(len(cand)), "end_outside_reach": info_reach}
-    try:
-        p = _project(model, b, p0, y_pushed, n_out)
-        info["refined"] = True
-    except SolverError as exc:
-        p = p0
+    p = _projected(model, b, p0, y_pushed, n_out) if first is None else first
+    if isinstance(p, SolverError):
+        p, exc = p0, p
         info.update({"refined": False, "solver": exc.status})
+    else:
+        info["refined"] = True
     if np.linalg.norm(p - p0) > 2 * model.settings.reach_radius:
         p, info["refined"] = p0, False  # F = 0 is far from every observed contact here: trust the data
-    elif b.pusher == 0 and info.get("refined") and _out_of_reach(model, p, p0):
+    elif b.pusher == 0 and info.get("refined") and (
+            float(r_first[0]) > HAND_TOL if first is not None else _out_of_reach(model, p, p0)):
+        # (solved with the middle candidate's push, which passed: p0 is in reach)
         p, info["refined"] = p0, False  # F = 0 lies past the hand's reach where the contacts do not
     info["contact_quality"] = round(contact_quality(model, b, p, n_out, y), 4)
     return p, info
@@ -486,19 +493,31 @@ def _out_of_reach(model, p, p0) -> bool:
     return bool(r[0] > HAND_TOL >= r[1])
 
 
-def _followable(hr, qs: list, shift: np.ndarray) -> tuple[np.ndarray, float]:
-    """(candidate, residual): the first of ``qs`` (the face's middle first) whose whole push, the
-    segment q → q + shift, the hand can follow (largest residual ≤ HAND_TOL); if none can, the one
-    whose push ends nearest the reach, with that distance (DESIGN 10).
+def _projected(model, b, p0, y_pushed, n):
+    """:func:`_project`, with its SolverError returned rather than raised (the caller decides later)."""
+    try:
+        return _project(model, b, p0, y_pushed, n)
+    except SolverError as exc:
+        return exc
+
+
+def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """(candidate, residual, residuals of ``also``): the first of ``qs`` (the face's middle first)
+    whose whole push, the segment q → q + shift, the hand can follow (largest residual ≤ HAND_TOL);
+    if none can, the one whose push ends nearest the reach, with that distance (DESIGN 10).
+    ``also``: points solved in the same call as the middle candidate's push; their residuals are
+    returned when that push passes, else None.
 
     The middle candidate's path is solved first, on its own: it usually passes, and then no other
     candidate's end or path is solved at all — the out-of-reach ones cost the most (their
     Gauss–Newton restarts).  Every point is solved on its own (:meth:`HandReach.solve_many`), so which
     points share a call changes no residual, and the answer is the full search's.
     """
-    first = hr.solve_many(hr.path_points(qs[0], qs[0] + shift, spacing=0.05))[1]
+    path = hr.path_points(qs[0], qs[0] + shift, spacing=0.05)
+    r = hr.solve_many(path if also is None else np.vstack([path, np.atleast_2d(also)]))[1]
+    first = r[:len(path)]
     if float(np.max(first)) <= HAND_TOL:
-        return qs[0], float(np.max(first))
+        return qs[0], float(np.max(first)), None if also is None else r[len(path):]
     ends = hr.solve_many(np.array([q + shift for q in qs]))[1]  # the paths' ends first: cheap
     best = (qs[int(np.argmin(ends))], float(np.min(ends)))
     # the whole paths of the other candidates whose end is reachable, in one batch, taken in order
@@ -509,8 +528,8 @@ def _followable(hr, qs: list, shift: np.ndarray) -> tuple[np.ndarray, float]:
     for j, k in enumerate(ok):
         miss = float(np.max(res[cuts[j]:cuts[j + 1]]))
         if miss <= HAND_TOL:
-            return qs[k], miss
-    return best
+            return qs[k], miss, None
+    return best[0], best[1], None
 
 
 #: how far along the push normal the via point may move from the contact it starts at
