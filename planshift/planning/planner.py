@@ -484,7 +484,7 @@ def _face(model, b, gmap, way: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # (a push label under noise with the hand elsewhere) would place the via point alone
         face = match & straight if np.count_nonzero(match & straight) >= MIN_FACE else match
         hit = cache[3][key] = (face, n_out)
-    return hit
+    return hit[0].copy(), hit[1].copy()  # the cache's own arrays are never handed out
 
 
 def _out_of_reach(model, p, p0) -> bool:
