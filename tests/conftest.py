@@ -156,6 +156,43 @@ def paper_model_path(paper_model, tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="session")
+def paper_start():
+    """The paper scene's episode-0 start (observation and joints), for single-plan tests."""
+    from planshift.world.simulator import World
+
+    return World("paper").reset(seed=0)
+
+
+def copy_model(model):
+    """A copy of a model a test may change without touching the shared :func:`paper_model`."""
+    from planshift.learning.model import Model
+
+    return Model.from_bytes(model.to_bytes())
+
+
+def drive_to(scene, model, episode, true_index, q, **controller_options):
+    """Plan and roll out in DART: object ``true_index`` (unpermuted) to ``q``, from ``episode``'s start.
+
+    Returns the controller, its last step's report and the final error in the true position.
+    """
+    from planshift.planning.controller import Controller
+    from planshift.planning.planner import plan
+    from planshift.world.simulator import World
+
+    world = World(scene)
+    obs = world.reset(seed=episode)
+    perm = list(scene.observation.permutation or range(scene.n_observations))
+    col = perm.index(true_index)
+    p = plan(model, observation=obs.y, joints=obs.theta, target={col: q})
+    ctl = Controller(model, p, max_steps=600, **controller_options)
+    while True:
+        r = ctl.step(obs.y, obs.theta)
+        if r["done"]:
+            return ctl, r, abs(float(obs.y_true[perm][col]) - q)
+        obs = world.step(r["dtheta"])
+
+
 def assert_same_learn(a, b):
     """Two learned models are the same learn: every array bit for bit, every header value and the
     summary, timings aside (tests/test_service_e2e.py: the service's learn against the library's)."""

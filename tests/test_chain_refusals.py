@@ -17,25 +17,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import copy_model
 from planshift.errors import UnreachableTargetError
-from planshift.learning.model import Model
 from planshift.learning.reach_chain import HAND_TOL, hand_reach
 from planshift.planning.approach import object_polygon
 from planshift.planning.planner import plan
-from planshift.world.simulator import World
 
 pytestmark = pytest.mark.slow
 
 BOX, DISC = 2, 3  # the paper scene's box and disc positions in y (no permutation)
-
-
-@pytest.fixture(scope="module")
-def start():
-    return World("paper").reset(seed=0)
-
-
-def _copy(m):
-    return Model.from_bytes(m.to_bytes())
 
 
 def _depth(m, b, y):
@@ -44,10 +34,10 @@ def _depth(m, b, y):
     return float(np.ptp(poly @ (ax / np.linalg.norm(ax))))
 
 
-def test_a_few_opposite_push_labels_at_a_face_do_not_shrink_the_polygon(paper_model, start):
+def test_a_few_opposite_push_labels_at_a_face_do_not_shrink_the_polygon(paper_model, paper_start):
     """The box's pushes to the right only, then 3 pushes labelled "to the left" at the same face
     (what noise makes of the last steps of a push): the polygon is as deep as without them."""
-    m, y = _copy(paper_model), start.y
+    m, y = copy_model(paper_model), paper_start.y
     b = m.boundary_between(0, 1)
     right = np.flatnonzero(b.contact_dv[:, 0] > 0)
     b.contact_x, b.contact_du, b.contact_dv = b.contact_x[right], b.contact_du[right], b.contact_dv[right]
@@ -61,40 +51,40 @@ def test_a_few_opposite_push_labels_at_a_face_do_not_shrink_the_polygon(paper_mo
     assert got > 0.8 * clean, (got, clean)
 
 
-def test_a_pusher_past_the_end_of_its_rail_is_refused(paper_model, start):
+def test_a_pusher_past_the_end_of_its_rail_is_refused(paper_model, paper_start):
     """The disc 0.3 up its rail needs the box about 0.3 up too: with the box's rail ending 0.1
     above where it is, the target is refused before any motion, naming the box's rail (object1)."""
-    y = start.y
+    y = paper_start.y
     target = {DISC: float(y[DISC]) + 0.3}
-    plan(paper_model, observation=y, joints=start.theta, target=target)  # plannable as the scene is
-    m = _copy(paper_model)
+    plan(paper_model, observation=y, joints=paper_start.theta, target=target)  # plannable as the scene is
+    m = copy_model(paper_model)
     sc = m.scene
     box = sc.objects[0]
     short = box.model_copy(update={"rail": box.rail.model_copy(update={"limits": [0.0, float(y[BOX]) + 0.1]})})
     m.scene = sc.model_copy(update={"objects": [short, *sc.objects[1:]]})
     with pytest.raises(UnreachableTargetError, match=r"needs group 1 at .*beyond the end of object1's rail"):
-        plan(m, observation=y, joints=start.theta, target=target)
+        plan(m, observation=y, joints=paper_start.theta, target=target)
 
 
-def test_a_push_past_the_data_the_hand_cannot_follow_is_refused_inside_an_r_ball(paper_model, start):
+def test_a_push_past_the_data_the_hand_cannot_follow_is_refused_inside_an_r_ball(paper_model, paper_start):
     """The disc pushed with the box 0.12 past the farthest it was seen, with R_r = 0.2 so that an
     R-ball holds the target: past every observation the hand must still follow the push, and
     there it cannot (the disc is out of the hand's reach beyond about 1.98), so it is refused."""
-    m, y = _copy(paper_model), start.y
+    m, y = copy_model(paper_model), paper_start.y
     m.reach.radius[2] = 0.2
     pts = np.concatenate([p for _, p in m.reach.cells_of(m.chain_modes(m.chain(2)))])[:, 0]
     far = float(pts.max()) + 0.12
     assert far - float(pts.max()) < m.reach.radius[2]  # inside the R-ball of the farthest push
     near = float(pts.max()) - 0.05
-    plan(m, observation=y, joints=start.theta, target={DISC: near})  # within the data: planned
+    plan(m, observation=y, joints=paper_start.theta, target={DISC: near})  # within the data: planned
     with pytest.raises(UnreachableTargetError, match="needs the hand .* beyond what the learned kinematics"):
-        plan(m, observation=y, joints=start.theta, target={DISC: far})
+        plan(m, observation=y, joints=paper_start.theta, target={DISC: far})
 
 
 def test_the_hand_reaches_over_the_stated_joint_limits_not_only_the_observed_range(paper_model):
     """The kinematic map with its observed range cut to the middle half of the first joint's: a
     point only the rest of the range reaches is reachable, as the arm's limits say."""
-    m = _copy(paper_model)
+    m = copy_model(paper_model)
     lim = np.asarray(m.scene.arm.joint_limits, float)
     lo, hi = lim[:, 0].copy(), lim[:, 1].copy()
     span = hi[0] - lo[0]

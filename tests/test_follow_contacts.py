@@ -16,47 +16,37 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import copy_model
 from planshift.errors import UnreachableTargetError
-from planshift.learning.model import Model
 from planshift.learning.reach_chain import HAND_TOL
 from planshift.planning.planner import plan
-from planshift.world.simulator import World
 
 pytestmark = pytest.mark.slow
 
 BOX, DISC = 2, 3  # the paper scene's box and disc positions in y (no permutation)
 
 
-@pytest.fixture(scope="module")
-def start():
-    return World("paper").reset(seed=0)
-
-
-def _copy(m):
-    return Model.from_bytes(m.to_bytes())
-
-
-def test_a_push_the_follow_slope_overstates_is_planned_from_the_contacts(paper_model, start):
+def test_a_push_the_follow_slope_overstates_is_planned_from_the_contacts(paper_model, paper_start):
     """The hand→box follow slope 10 % too steep and R_r of the disc 0 (every disc target is past the
     data): the planned push ends outside the reach, yet the disc to 1.9 (paper T3) is planned, as
     the contacts carried along the line they trace reach; the disc to 2.05 is still refused."""
-    m, y = _copy(paper_model), start.y
+    m, y = copy_model(paper_model), paper_start.y
     gm = m.map_between(0, 1)
     gm.follow_ = 1.1 * gm.follow_
     m.reach.radius[DISC - 1] = 0.0
-    p = plan(m, observation=y, joints=start.theta, target={DISC: 1.9})
+    p = plan(m, observation=y, joints=paper_start.theta, target={DISC: 1.9})
     assert p.reach_extrapolated
     # the planned push alone would have refused it
     assert p.via_points[0]["end_outside_reach"] > HAND_TOL, p.via_points[0]["end_outside_reach"]
     with pytest.raises(UnreachableTargetError, match="needs the hand .* beyond what the learned kinematics"):
-        plan(m, observation=y, joints=start.theta, target={DISC: 2.05})
+        plan(m, observation=y, joints=paper_start.theta, target={DISC: 2.05})
 
 
-def test_steps_that_moved_the_object_below_the_motion_floor_do_not_place_the_via_point(paper_model, start):
+def test_steps_that_moved_the_object_below_the_motion_floor_do_not_place_the_via_point(paper_model, paper_start):
     """Twice as many lower-face contacts as real downward pushes, labelled as pushing the box down by
     2e-5: the via point to push the box down stays on its upper face (x above the box's centre)."""
-    m, y = _copy(paper_model), start.y
-    clean = plan(m, observation=y, joints=start.theta, target={BOX: 0.5}).via_points[0]["point"]
+    m, y = copy_model(paper_model), paper_start.y
+    clean = plan(m, observation=y, joints=paper_start.theta, target={BOX: 0.5}).via_points[0]["point"]
     assert clean[0] > y[BOX]
     b = m.boundary_between(0, 1)
     up, down = np.flatnonzero(b.contact_dv[:, 0] > 0), np.flatnonzero(b.contact_dv[:, 0] < 0)
@@ -64,6 +54,6 @@ def test_steps_that_moved_the_object_below_the_motion_floor_do_not_place_the_via
     b.contact_x = np.vstack([b.contact_x, b.contact_x[odd]])
     b.contact_du = np.vstack([b.contact_du, b.contact_du[np.resize(down, len(odd))]])
     b.contact_dv = np.vstack([b.contact_dv, np.full((len(odd), 1), -2e-5)])
-    got = plan(m, observation=y, joints=start.theta, target={BOX: 0.5}).via_points[0]["point"]
+    got = plan(m, observation=y, joints=paper_start.theta, target={BOX: 0.5}).via_points[0]["point"]
     assert got[0] > y[BOX], (got, clean)
     assert np.linalg.norm(np.subtract(got, clean)) < 0.02, (got, clean)

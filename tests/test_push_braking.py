@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import drive_to
 from planshift.mapping.chain import StepResult
 from planshift.planning.braking import BRAKE, CATCH_UP, GAIN_WINDOW
 from planshift.planning.controller import Controller
@@ -89,23 +90,9 @@ def scene36():
     return scene, planshift.learn(scene, seed=36)
 
 
-def _drive(scene, model, episode, true_index, q, **kw):
-    world = World(scene)
-    obs = world.reset(seed=episode)
-    perm = list(scene.observation.permutation or range(scene.n_observations))
-    col = perm.index(true_index)
-    p = plan(model, observation=obs.y, joints=obs.theta, target={col: q})
-    ctl = Controller(model, p, max_steps=600, **kw)
-    while True:
-        r = ctl.step(obs.y, obs.theta)
-        if r["done"]:
-            return ctl, r, abs(float(obs.y_true[perm][col]) - q)
-        obs = world.step(r["dtheta"])
-
-
 def test_a_far_push_under_noise_stops_on_its_target(scene36):
     """Episode 36007: the box pushed to 0.982 (the far third of its interval) at noise 0.003.  At full
     speed the hand ran 2 cm a step into the box and left it 0.013 past the target, out of tolerance."""
-    ctl, r, err = _drive(*scene36, 36007, 2, 0.9823)
+    ctl, r, err = drive_to(*scene36, 36007, 2, 0.9823)
     assert r["success"] and err <= 0.01, (r.get("reason"), err)
     assert ctl.push.gain_ > 1.0  # the push made more than was asked: that is what is braked for

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planshift.learning.model import Model
+from conftest import copy_model, drive_to
 from planshift.planning.approach import _halfplanes, object_polygon, staging_point
 from planshift.planning.planner import MIN_FACE, via_point
 from planshift.world.simulator import World
@@ -30,15 +30,10 @@ pytestmark = pytest.mark.slow
 BOX = 2  # the paper scene's box position in y (no permutation)
 
 
-@pytest.fixture(scope="module")
-def start():
-    return World("paper").reset(seed=0)
-
-
-def test_a_via_point_outside_the_polygon_stages_just_outside_it(paper_model, start):
+def test_a_via_point_outside_the_polygon_stages_just_outside_it(paper_model, paper_start):
     """A point beside the box's upper-left corner, normal up-left (both the left and the top side
     face it): the point is outside already, so the staging point is STAGING out along the normal."""
-    m, y = paper_model, start.y
+    m, y = paper_model, paper_start.y
     b = m.boundary_between(0, 1)
     poly = object_polygon(m, b, y)
     n, c = _halfplanes(poly)
@@ -53,12 +48,12 @@ def test_a_via_point_outside_the_polygon_stages_just_outside_it(paper_model, sta
     assert 0.004 <= out <= 0.05 + 1e-9, out  # the staging distance (or less, near the reach's edge)
 
 
-def test_one_straight_contact_does_not_make_a_face(paper_model, start):
+def test_one_straight_contact_does_not_make_a_face(paper_model, paper_start):
     """The box's pushes to the right with every pusher step turned 60° off the push (none straight),
     and one straight contact 0.2 to the left of the face (a spurious label): the via point is on the
     face the many contacts show, not on the one."""
-    m = Model.from_bytes(paper_model.to_bytes())
-    y = start.y
+    m = copy_model(paper_model)
+    y = paper_start.y
     b = m.boundary_between(0, 1)
     gmap = m.map_between(0, 1)
     right = np.flatnonzero(b.contact_dv[:, 0] > 0)
@@ -79,13 +74,13 @@ def test_one_straight_contact_does_not_make_a_face(paper_model, start):
     assert abs(float(point @ n_out) - face) < 0.1, (point, face)  # the odd one is 0.2 out
 
 
-def test_a_route_to_a_staging_point_inside_another_polygon_still_goes_around_the_box(paper_model, start):
+def test_a_route_to_a_staging_point_inside_another_polygon_still_goes_around_the_box(paper_model, paper_start):
     """A staging point right of the box that lies in another object's polygon (a gap narrower than
     the polygons say): no leg into it is clear of that polygon, and the route used to go straight
     on — through the box.  That polygon no longer binds; the path goes around the box."""
     from planshift.planning.approach import route, segment_hits
 
-    m, y = paper_model, start.y
+    m, y = paper_model, paper_start.y
     box = object_polygon(m, m.boundary_between(0, 1), y)
     lo, hi = box.min(axis=0), box.max(axis=0)
     hand = np.array([lo[0] - 0.1, 0.5 * (lo[1] + hi[1])])  # left of the box, at its height
@@ -105,28 +100,11 @@ def scene16():
     return scene, planshift.learn(scene, seed=16)
 
 
-def _drive(scene, model, episode, true_index, q):
-    import planshift
-    from planshift.planning.controller import Controller
-
-    world = World(scene)
-    obs = world.reset(seed=episode)
-    perm = list(scene.observation.permutation or range(scene.n_observations))
-    col = perm.index(true_index)
-    p = planshift.plan(model, observation=obs.y, joints=obs.theta, target={col: q})
-    ctl = Controller(model, p, max_steps=600)
-    while True:
-        r = ctl.step(obs.y, obs.theta)
-        if r["done"]:
-            return ctl, r, abs(float(obs.y_true[perm][col]) - q)
-        obs = world.step(r["dtheta"])
-
-
 def test_a_hand_held_by_its_joint_range_goes_around_in_joint_space(scene16):
     """Pushing object1 to the far third of its interval from episode 16007, the hand stalled above the
     box with two joints at the ends of their observed range ('no progress' until it gave up, issue 12).
     Going around in joint space it reaches the target."""
-    ctl, r, err = _drive(*scene16, 16007, 2, 1.5141)
+    ctl, r, err = drive_to(*scene16, 16007, 2, 1.5141)
     assert ctl.detours >= 1, "the hand never went around in joint space"
     assert r["success"] and err <= 0.01, r.get("reason")
 
@@ -137,7 +115,7 @@ def test_targets_behind_a_gap_between_two_objects_are_reached(scene16, episode, 
     object2's polygon, and the route went straight through the box), and object3 through the direct
     push of object2 (its staging point lay in object1's polygon): both gave up on unplanned
     transitions (issue 12)."""
-    ctl, r, err = _drive(*scene16, episode, true_index, q)
+    ctl, r, err = drive_to(*scene16, episode, true_index, q)
     assert r["success"] and err <= 0.01, r.get("reason")
 
 
@@ -163,5 +141,5 @@ def test_a_via_point_whose_boundary_lies_out_of_reach_keeps_the_contact(scene33)
     p = planshift.plan(model, observation=obs.y, joints=obs.theta, target={perm.index(2): 1.0821})
     point = np.asarray(p.via_points[0]["point"])
     assert hand_reach(model).residual(point) <= HAND_TOL, point
-    ctl, r, err = _drive(scene, model, 33005, 2, 1.0821)
+    ctl, r, err = drive_to(scene, model, 33005, 2, 1.0821)
     assert r["success"] and err <= 0.01, r.get("reason")
