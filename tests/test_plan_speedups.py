@@ -260,3 +260,55 @@ def test_the_face_a_via_point_pushes_follows_a_refit_of_the_contacts(paper_model
     b.set_contacts(y_prev, y)
     with pytest.raises(UnreachableTargetError):
         _face(m, b, gm, way)
+
+
+def test_the_scalar_two_joint_reach_agrees_with_the_batch_path(monkeypatch):
+    """The few-point solves run point by point in floats (SCALAR_MAX_POINTS): on random sets of 1-16
+    points, in reach and out of it, they give the batch path's angles and residuals to 1e-12 wherever
+    the iteration settles, and the same verdict (residual against HAND_TOL) everywhere."""
+    import planshift.learning.reach_chain as rc
+
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(2).uniform(lo, hi, (600, 2))
+    hr = HandReach(KinematicMap().fit(th, forward(scene, th)))
+    assert hr._w2 is not None  # the paper arm's two joints take the scalar path
+    rng = np.random.default_rng(3)
+    settled = 0
+    for trial in range(120):
+        n = int(rng.integers(1, rc.SCALAR_MAX_POINTS + 1))
+        if trial % 2:
+            P = hr.points[rng.integers(0, len(hr.points), n)] + rng.normal(0, 0.02, (n, 2))
+        else:
+            P = np.array(scene.arm.base) + rng.uniform(-2.0, 2.0, (n, 2))
+        start = hr.tree.query(P, k=1)[1]
+        a_th, a_r, a_still = hr._gauss_newton(P, start, 10)
+        th_s, r_s = hr.solve_many(P)
+        with monkeypatch.context() as mp:
+            mp.setattr(rc, "SCALAR_MAX_POINTS", 0)
+            b_th, b_r, b_still = hr._gauss_newton(P, start, 10)
+            th_b, r_b = hr.solve_many(P)
+        assert np.array_equal(a_still, b_still)
+        ok = ~a_still  # settled: on the map, at a bound or at rest
+        settled += int(ok.sum())
+        assert np.all(np.abs(a_th - b_th)[ok] < 1e-12) and np.all(np.abs(a_r - b_r)[ok] < 1e-12)
+        assert np.array_equal(r_s > HAND_TOL, r_b > HAND_TOL)
+        assert np.all(np.abs(r_s - r_b) < 1e-8)
+    assert settled > 500
+
+
+def test_a_kinematic_map_refitted_in_place_leaves_the_scalar_reach_path():
+    """The scalar path holds the weights as floats; a map refitted after the reach was built must not
+    be solved with the old ones (the batch path reads the map's live weights)."""
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(4).uniform(lo, hi, (400, 2))
+    km = KinematicMap().fit(th, forward(scene, th))
+    hr = HandReach(km)
+    P = forward(scene, th[:3])
+    assert np.all(hr.solve_many(P)[1] < 1e-6)
+    km.fit(th, forward(scene, th) + 0.3)  # every hand point moved by (0.3, 0.3)
+    r = hr.solve_many(P + 0.3)[1]
+    assert np.all(r < 1e-6)

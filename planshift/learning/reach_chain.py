@@ -25,11 +25,17 @@ place the hand can be without pushing it (:func:`inside_object`).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: residual of the kinematic inverse below which a hand point counts as reachable
 HAND_TOL = 5e-3
 _GRID_POINTS = 40_000  # size of the joint-range sample that seeds the inverse
+#: solves of at most this many points on a two-joint trigonometric map run point by point in
+#: Python floats (:func:`_gauss_newton_2j`): a plan's reach solves are 1-12 points, where each of
+#: the batch path's ~80 numpy calls per iteration costs more than the whole point's arithmetic
+SCALAR_MAX_POINTS = 16
 
 
 class HandReach:
@@ -72,6 +78,11 @@ class HandReach:
         self.points = kin.predict(theta)
         self.tree = cKDTree(self.points)
         self.lo, self.hi = lo, hi
+        self._w2 = None
+        if getattr(kin, "basis_", None) == "trig" and n == 2 and kin.W_.shape == (9, 2):
+            # the map's weights as Python floats for the scalar path; kept with the array they
+            # came from, so a map refitted in place falls back to the batch path
+            self._w2 = (kin.W_, tuple(float(v) for v in kin.W_[:, 0]), tuple(float(v) for v in kin.W_[:, 1]))
 
     def solve_many(self, points, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
         """(θ (N, n), residual (N,)) for hand points (N, 2): projected damped Gauss–Newton
@@ -102,6 +113,9 @@ class HandReach:
         others iterating.  The map and its Jacobian come from one evaluation of the basis
         per iteration; it starts at the samples ``start`` (indices).  Returns (θ, residual, still
         improving after ``iterations``)."""
+        w2 = self._w2
+        if w2 is not None and len(P) <= SCALAR_MAX_POINTS and w2[0] is self.kin.W_:
+            return _gauss_newton_2j(w2[1], w2[2], P, self.theta[start], self.lo, self.hi, iterations)
         th = self.theta[start]  # fancy indexing: a copy
         f, J = self._eval(th)
         active = np.arange(len(P))
@@ -151,6 +165,62 @@ class HandReach:
     def path_residual(self, a, b, spacing: float = 0.03) -> float:
         """The largest residual along the segment a → b."""
         return float(np.max(self.solve_many(self.path_points(a, b, spacing))[1]))
+
+
+def _eval_2j(wx, wy, t0: float, t1: float):
+    """The two-joint trigonometric map and its Jacobian at (θ0, θ1), in Python floats.
+
+    The basis is [1, cos θ0, sin θ0] ⊗ [1, cos θ1, sin θ1] (feature 3i + j, as
+    :func:`planshift.mapping.kinematic._trig_features` orders it), so with
+    G_j = W_j + cos θ0 W_{3+j} + sin θ0 W_{6+j}:  f = G_0 + cos θ1 G_1 + sin θ1 G_2,
+    ∂f/∂θ1 = −sin θ1 G_1 + cos θ1 G_2, and ∂f/∂θ0 the same sum over H_j = −sin θ0 W_{3+j} + cos θ0 W_{6+j}.
+    Returns (fx, fy, ∂fx/∂θ0, ∂fx/∂θ1, ∂fy/∂θ0, ∂fy/∂θ1).
+    """
+    c0, s0, c1, s1 = math.cos(t0), math.sin(t0), math.cos(t1), math.sin(t1)
+    out = []
+    for w in (wx, wy):  # written out: a generator here cost more than the arithmetic
+        g1, g2 = w[1] + c0 * w[4] + s0 * w[7], w[2] + c0 * w[5] + s0 * w[8]
+        out += (w[0] + c0 * w[3] + s0 * w[6] + c1 * g1 + s1 * g2,
+                c0 * w[6] - s0 * w[3] + c1 * (c0 * w[7] - s0 * w[4]) + s1 * (c0 * w[8] - s0 * w[5]),
+                c1 * g2 - s1 * g1)
+    return out[0], out[3], out[1], out[2], out[4], out[5]
+
+
+def _gauss_newton_2j(wx, wy, P, th0, lo, hi, iterations):
+    """:meth:`HandReach._gauss_newton` for a two-joint trigonometric map, point by point in floats.
+
+    The same iteration and the same stopping rules (on the map: residual < 1e-7; resting: step
+    ≤ 1e-9 rad or residual change ≤ 1e-9; bounds by clipping), so it agrees with the batch path
+    to rounding (the batch sums the basis through BLAS, in another order).
+    """
+    lo0, lo1, hi0, hi1 = float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+    th = np.empty((len(P), 2))
+    r = np.empty(len(P))
+    still = np.zeros(len(P), bool)
+    for k, ((px, py), (t0, t1)) in enumerate(zip(P.tolist(), th0.tolist())):
+        fx, fy, a0, a1, b0, b1 = _eval_2j(wx, wy, t0, t1)
+        for _ in range(iterations):
+            ex, ey = px - fx, py - fy
+            ne = math.sqrt(ex * ex + ey * ey)
+            if ne < 1e-7:
+                break
+            # (J Jᵀ + 1e-6 I)⁻¹ e by Cramer's rule, then the step Jᵀ(·), as _solve_spd
+            a, b, d = a0 * a0 + a1 * a1 + 1e-6, a0 * b0 + a1 * b1, b0 * b0 + b1 * b1 + 1e-6
+            det = a * d - b * b
+            x0, x1 = (d * ex - b * ey) / det, (a * ey - b * ex) / det
+            n0 = min(max(t0 + (a0 * x0 + b0 * x1), lo0), hi0)
+            n1 = min(max(t1 + (a1 * x0 + b1 * x1), lo1), hi1)
+            moved = max(abs(n0 - t0), abs(n1 - t1)) > 1e-9
+            t0, t1 = n0, n1
+            fx, fy, a0, a1, b0, b1 = _eval_2j(wx, wy, t0, t1)
+            ex, ey = px - fx, py - fy
+            if not (moved and abs(ne - math.sqrt(ex * ex + ey * ey)) > 1e-9):
+                break
+        else:
+            still[k] = True  # still improving after ``iterations``, as the batch path's ``active``
+        th[k] = t0, t1
+        r[k] = math.sqrt((px - fx) ** 2 + (py - fy) ** 2)
+    return th, r, still
 
 
 def _norms(e: np.ndarray) -> np.ndarray:
