@@ -32,10 +32,11 @@ import numpy as np
 #: residual of the kinematic inverse below which a hand point counts as reachable
 HAND_TOL = 5e-3
 _GRID_POINTS = 40_000  # size of the joint-range sample that seeds the inverse
-#: solves of at most this many points on a two-joint trigonometric map run point by point in
-#: Python floats (:func:`_gauss_newton_2j`): a plan's reach solves are 1-12 points, where each of
-#: the batch path's ~80 numpy calls per iteration costs more than the whole point's arithmetic
-SCALAR_MAX_POINTS = 16
+#: solves of at most this many points on a two-joint trigonometric map run point by point in Python
+#: floats (:func:`_gauss_newton_2j`): a plan's reach solves are mostly 1-21 points, where each of the
+#: batch path's ~80 numpy calls per iteration costs more than a point's arithmetic (the two paths
+#: cost the same at ~48 points, measured)
+SCALAR_MAX_POINTS = 32
 
 
 class HandReach:
