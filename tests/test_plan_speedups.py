@@ -312,3 +312,29 @@ def test_a_kinematic_map_refitted_in_place_leaves_the_scalar_reach_path():
     km.fit(th, forward(scene, th) + 0.3)  # every hand point moved by (0.3, 0.3)
     r = hr.solve_many(P + 0.3)[1]
     assert np.all(r < 1e-6)
+
+
+def test_a_local_fit_below_the_support_it_needs_is_not_solved_and_dlower_uses_the_global_fit():
+    """``local_one(x, min_support)`` skips the robust fit where the caller would throw it away: it
+    returns None with the support, and the fit itself above it; dlower answers as before on both sides."""
+    from planshift.mapping.adapters import MIN_SUPPORT
+    from planshift.mapping.fitting import damped_pinv_solve
+
+    rng = np.random.default_rng(5)
+    x = np.column_stack([rng.uniform(0.5, 1.5, 200), rng.uniform(-0.2, 0.2, 200), rng.uniform(0.3, 1.2, 200)])
+    du = rng.normal(0, 0.01, (200, 2))
+    gm = GroupMap(bandwidths=(1.2,)).fit(x, du, du[:, :1] + rng.normal(0, 0.002, (200, 1)))
+    dy = np.array([0.01])
+    seen = {True: 0, False: 0}
+    for q in np.vstack([x[:10], x[:10] + [0.6, 0.3, 0.5], x[:10] + [1.5, 0.6, 1.2]]):
+        P, sup = gm.local_one(q, min_support=MIN_SUPPORT)
+        full, sup_full = gm.local_one(q)
+        assert sup == sup_full == gm.support(q)
+        low = sup < MIN_SUPPORT
+        seen[low] += 1
+        assert (P is None) == low
+        if not low:
+            assert np.array_equal(P, full)
+        want = gm.dlower_global(dy) if low else damped_pinv_solve(full, dy, gm.damping)
+        assert np.array_equal(gm.dlower(q[:2], q[2:], dy), want)
+    assert seen[True] >= 5 and seen[False] >= 5

@@ -18,6 +18,7 @@ pickle.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Iterable
 
 import numpy as np
@@ -45,7 +46,10 @@ def bin_centre(label: str, width: float) -> np.ndarray:
     return np.array([int(i) for i in label.split(";")], float) * width
 
 
+@lru_cache(maxsize=4096)
 def parse_key(k: str) -> tuple[Tau, G]:
+    """The (τ, g) of a :func:`key` string (kept: a plan asks for every cell of its τ, ~20 of them,
+    and the parse was ~5 µs a key; the answer is a tuple of strings and ints, so sharing it is safe)."""
     t, _, rest = k.partition("|")
     tau = tuple(int(x) for x in t.split("-"))
     g = tuple((s, b) for s, b in (item.rsplit("@", 1) for item in rest.split(",") if item))

@@ -70,8 +70,8 @@ class GroupMap(PushMap):
 
     def dlower(self, y_low, y_up, dy_up) -> np.ndarray:
         x = np.concatenate([np.ravel(y_low), np.ravel(y_up)])
-        P, support = self.local_one(x)
-        if support < MIN_SUPPORT:  # few pushes seen here: the local fit is a guess
+        P, support = self.local_one(x, min_support=MIN_SUPPORT)
+        if P is None:  # few pushes seen here (support < MIN_SUPPORT): the local fit is a guess
             return self.dlower_global(dy_up)
         return damped_pinv_solve(P, finite_vector(dy_up, self.d_j_, "dy"), self.damping)  # transform's
 

@@ -59,7 +59,8 @@ def solve_small(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     if d == 1:
         return B / A[0, 0]
     if d == 2:
-        a, b, c, e = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+        # Python floats: the same IEEE double arithmetic as numpy's scalars, without their overhead
+        (a, b), (c, e) = A.tolist()
         det = a * e - b * c
         if det > 1e-12 * (a * e):  # else singular to working precision: LAPACK says so
             out = np.empty(B.shape)

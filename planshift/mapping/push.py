@@ -157,20 +157,32 @@ class PushMap:
         plain matrix products, without the batch's (Q, N, ·) einsums and row-wise sorts — a
         single-query local fit was ~1.3 ms, almost all of it array overhead on ~200 rows."""
         du, dv = self.du_, self.dv_
-        prior_A = lam * np.eye(self.d_i_)
-        prior_B = lam * self.P_global_.T
+        prior = self.__dict__.get("_prior_one")
+        if prior is None or prior[0] != lam or prior[1] is not self.P_global_:
+            # the global fit's prior terms depend on the fit only (a refit replaces P_global_)
+            prior = (lam, self.P_global_, lam * np.eye(self.d_i_), lam * self.P_global_.T)
+            self._prior_one = prior
+        prior_A, prior_B = prior[2], prior[3]
         w = k
         P = None
         for it in range(4):
             if it > 0:
                 r = dv - du @ P.T
-                e = np.sqrt(np.einsum("nj,nj->n", r, r))
-                order = np.argsort(e)
-                cw = np.cumsum(k[order])
-                med = e[order[int(np.searchsorted(cw, 0.5 * cw[-1]))]]  # weighted median, as weighted_median
+                if r.shape[1] == 1:  # a 1-D pushed group: the norm is sqrt(r²), einsum's sum of one term
+                    r0 = r[:, 0]
+                    e = np.sqrt(r0 * r0)
+                else:
+                    e = np.sqrt(np.einsum("nj,nj->n", r, r))
+                order = e.argsort()
+                cw = k[order].cumsum()
+                med = e[order[int(cw.searchsorted(0.5 * cw[-1]))]]  # weighted median, as weighted_median
                 scale = max(1.4826 * float(med), self.scale_)
-                t = np.maximum(1.0 - (e / (4.685 * scale)) ** 2, 0.0)
-                w = k * t * t
+                t = e / (4.685 * scale)
+                t *= t
+                np.subtract(1.0, t, out=t)
+                np.maximum(t, 0.0, out=t)
+                w = k * t
+                w *= t
             wdu = du * w[:, None]
             P = solve_small(wdu.T @ du + prior_A, wdu.T @ dv + prior_B).T
         return P
@@ -247,10 +259,17 @@ class PushMap:
         P = self.jacobian(finite_vector(x, self.d_i_ + self.d_j_, "x"))
         return damped_pinv_solve(P, dv, self.damping)
 
-    def local_one(self, x) -> tuple[np.ndarray, float]:
+    def local_one(self, x, min_support: float = 0.0) -> tuple[np.ndarray | None, float]:
         """(P(x), support(x)) for one x from one evaluation of the kernel weights: what
         :meth:`jacobian` and :meth:`support` give, for the caller that needs both (III.11 at
         the controller's every step and the planner's every via point).
+
+        Parameters
+        ----------
+        x : (d_i + d_j,) the configuration [y(i); y(j)].
+        min_support : below this support P(x) is not fitted and None is returned in its place
+            (a caller that then uses the global fit does not pay for the four robust
+            reweightings it would throw away).
 
         Raises
         ------
@@ -265,6 +284,8 @@ class PushMap:
             # the expressions of _weights and support: the numbers are theirs bit for bit
             k = np.exp(-0.5 * ((self.Z_ - z) ** 2).sum(1) / self.bandwidth_**2)
             sup = float(k.sum())
+        if sup < min_support:
+            return None, sup
         return self._solve_P_one(k, self.prior * self.u2_), sup
 
     def support(self, x) -> float:
