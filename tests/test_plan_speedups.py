@@ -338,3 +338,56 @@ def test_a_local_fit_below_the_support_it_needs_is_not_solved_and_dlower_uses_th
         want = gm.dlower_global(dy) if low else damped_pinv_solve(full, dy, gm.damping)
         assert np.array_equal(gm.dlower(q[:2], q[2:], dy), want)
     assert seen[True] >= 5 and seen[False] >= 5
+
+
+def test_the_planners_unchecked_f_is_decision_functions_bit_for_bit(slab):
+    """Boundary.F_rows (the via-point scans' F, without the input checks) computes what the SVM's
+    decision_function computes, row by row, whatever rows share the call."""
+    X = np.random.default_rng(6).uniform([-0.3, -0.1, 0.4], [0.3, 0.1, 0.6], (41, 3))
+    ref = slab.svm.decision_function(X)
+    assert np.array_equal(slab.F_rows(X), ref)
+    assert np.array_equal(np.concatenate([slab.F_rows(X[:16]), slab.F_rows(X[16:])]), ref)
+    empty = Boundary(lower=0, upper=1, pusher=0, pushed=1, pusher_cols=[0, 1], pushed_cols=[2],
+                     svm=BoundarySVM(), f_range=1.0, bin_width=0.1)
+    from planshift.errors import NotFittedError
+    with pytest.raises(NotFittedError):  # an unfitted SVM still says so
+        empty.F_rows(X)
+
+
+def _restarted(hr, P, iterations=10):
+    """The reference restart loop of HandReach.solve_many as it was before the all-in-reach exit."""
+    _, first = hr.tree.query(P, k=1)
+    th, r, moving = hr._gauss_newton(P, first, iterations)
+    idx = hr.tree.query(P, k=4)[1]
+    for k in range(1, 4):
+        held = np.any((th <= hr.lo + 1e-9) | (th >= hr.hi - 1e-9), axis=1) | moving
+        bad = np.flatnonzero((r > HAND_TOL) & held)
+        if not len(bad):
+            break
+        th2, r2, mv2 = hr._gauss_newton(P[bad], idx[bad, k], iterations)
+        better = r2 < r[bad]
+        th[bad[better]], r[bad[better]], moving[bad[better]] = th2[better], r2[better], mv2[better]
+    return th, r
+
+
+def test_hand_reach_restarts_exactly_where_the_reference_loop_does():
+    """solve_many leaves the restart loop at once when every point is in reach; a point just out of it
+    (residual 0.005-0.5, where a restart from the next nearest sample still gains) is restarted as before."""
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(0).uniform(lo, hi, (600, 2))
+    hr = HandReach(KinematicMap().fit(th, forward(scene, th)))
+    rng = np.random.default_rng(1)
+    P = np.array(scene.arm.base) + rng.uniform(-2, 2, (1500, 2))
+    _, r1, _ = hr._gauss_newton(P, hr.tree.query(P, k=1)[1], 10)
+    near = P[(r1 > HAND_TOL) & (r1 < 0.5)]
+    inside = P[r1 < 1e-6]
+    assert len(near) > 20 and len(inside) > 20
+    gained = 0
+    for S in [near[i:i + 1] for i in range(len(near))] + [inside[:5], np.vstack([inside[:5], near[:2]])]:
+        th_a, r_a = hr.solve_many(S)
+        th_b, r_b = _restarted(hr, S)
+        assert np.array_equal(r_a, r_b) and np.array_equal(th_a, th_b)
+        gained += int(len(S) == 1 and r_a[0] < hr._gauss_newton(S, hr.tree.query(S, k=1)[1], 10)[1][0])
+    assert gained > 0  # some of them gain by a restart: the test sees one skipped

@@ -53,6 +53,17 @@ class Boundary:
     def F(self, x: np.ndarray) -> float:
         return float(self.svm.decision_function(np.asarray(x, float)[None, :])[0])
 
+    def F_rows(self, X: np.ndarray) -> np.ndarray:
+        """F (III.12) for each row of X (m, p) that the planner built itself — finite floats of the
+        SVM's width — without ``decision_function``'s input checks (the same arithmetic, bit for bit;
+        the via-point scans evaluate ~10-40 rows a call, where the checks were a fifth of the cost)."""
+        svm = self.svm
+        if not hasattr(svm, "_A"):  # not a fitted BoundarySVM: its own method says what is wrong
+            return svm.decision_function(X)
+        from planshift.boundary.svm.kernel import kernel_expansion
+
+        return kernel_expansion(svm.scaler_.transform(X), svm._A, svm.dual_coef_, svm.sigma_, svm.intercept_)
+
     def gradF(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(self.svm.gradient(np.asarray(x, float)[None, :])[0], float)
 

@@ -96,6 +96,8 @@ class HandReach:
         for k in range(1, 4):
             # a point left outside is started again only where a bound held it or it was still
             # improving: one that came to rest inside the range is at the nearest the map gets
+            if not len(r) or float(r.max()) <= HAND_TOL:  # every point in reach (the usual case): nothing to restart
+                break
             held = np.any((th <= self.lo + 1e-9) | (th >= self.hi - 1e-9), axis=1) | moving
             bad = np.flatnonzero((r > HAND_TOL) & held)
             if not len(bad):

@@ -561,7 +561,7 @@ def _project(model, b, p0, y_pushed, n):
         X = np.empty((len(t), len(p0) + len(rest)))
         X[:, :len(p0)] = p0[None, :] + t[:, None] * n[None, :]
         X[:, len(p0):] = rest
-        return b.svm.decision_function(X)
+        return b.F_rows(X)
 
     ts = np.linspace(-PROJECT_REACH, PROJECT_REACH, _SCAN_POINTS)
     for scan in range(2):
@@ -570,11 +570,14 @@ def _project(model, b, p0, y_pushed, n):
             # is the whole scan's answer, bit for bit (the same grid points), at a fifth of the kernel
             # evaluations — the contact a via point starts from is usually close to F = 0
             mid = slice(_SCAN_POINTS // 2 - _SCAN_POINTS // 10, _SCAN_POINTS // 2 + _SCAN_POINTS // 10 + 1)
-            f = F(ts[mid])
-            if np.any(np.sign(f[:-1]) * np.sign(f[1:]) <= 0):
-                ts = ts[mid]
-            else:
-                f = F(ts)
+            f_mid = F(ts[mid])
+            if np.any(np.sign(f_mid[:-1]) * np.sign(f_mid[1:]) <= 0):
+                ts, f = ts[mid], f_mid
+            else:  # the rest of the grid only: each row's F does not depend on the rows beside it
+                f = np.empty(_SCAN_POINTS)
+                f[mid] = f_mid
+                outer = F(np.concatenate([ts[: mid.start], ts[mid.stop:]]))
+                f[: mid.start], f[mid.stop:] = outer[: mid.start], outer[mid.start:]
         else:
             f = F(ts)
         at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)  # brackets [t_k, t_k+1] holding a root
