@@ -391,3 +391,19 @@ def test_hand_reach_restarts_exactly_where_the_reference_loop_does():
         assert np.array_equal(r_a, r_b) and np.array_equal(th_a, th_b)
         gained += int(len(S) == 1 and r_a[0] < hr._gauss_newton(S, hr.tree.query(S, k=1)[1], 10)[1][0])
     assert gained > 0  # some of them gain by a restart: the test sees one skipped
+
+
+def test_solve_small_with_one_right_hand_side_is_the_general_2x2_path_bit_for_bit():
+    """The (2, 1) right-hand side (a 1-D pushed group's local fit) in floats gives the array path's
+    numbers exactly (that path's column for column), and LAPACK's to rounding."""
+    from planshift.mapping.fitting import solve_small
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        M = rng.normal(0, 1, (2, 2))
+        A = M @ M.T + 0.1 * np.eye(2)
+        B = rng.normal(0, 1, (2, 1))
+        one = solve_small(A, B)
+        two = solve_small(A, np.hstack([B, B]))  # the array path (two columns)
+        assert one.shape == (2, 1) and np.array_equal(one[:, 0], two[:, 0])
+        assert np.allclose(one, np.linalg.solve(A, B), rtol=1e-12, atol=1e-12)

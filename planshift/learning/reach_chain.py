@@ -211,9 +211,11 @@ def _gauss_newton_2j(wx, wy, P, th0, lo, hi, iterations):
             a, b, d = a0 * a0 + a1 * a1 + 1e-6, a0 * b0 + a1 * b1, b0 * b0 + b1 * b1 + 1e-6
             det = a * d - b * b
             x0, x1 = (d * ex - b * ey) / det, (a * ey - b * ex) / det
-            n0 = min(max(t0 + (a0 * x0 + b0 * x1), lo0), hi0)
-            n1 = min(max(t1 + (a1 * x0 + b1 * x1), lo1), hi1)
-            moved = max(abs(n0 - t0), abs(n1 - t1)) > 1e-9
+            # clipped to the range (np.minimum(np.maximum(·, lo), hi) for lo <= hi), without builtin calls
+            n0, n1 = t0 + (a0 * x0 + b0 * x1), t1 + (a1 * x0 + b1 * x1)
+            n0 = lo0 if n0 < lo0 else (hi0 if n0 > hi0 else n0)
+            n1 = lo1 if n1 < lo1 else (hi1 if n1 > hi1 else n1)
+            moved = abs(n0 - t0) > 1e-9 or abs(n1 - t1) > 1e-9
             t0, t1 = n0, n1
             fx, fy, a0, a1, b0, b1 = _eval_2j(wx, wy, t0, t1)
             ex, ey = px - fx, py - fy

@@ -63,6 +63,9 @@ def solve_small(A: np.ndarray, B: np.ndarray) -> np.ndarray:
         (a, b), (c, e) = A.tolist()
         det = a * e - b * c
         if det > 1e-12 * (a * e):  # else singular to working precision: LAPACK says so
+            if B.shape == (2, 1):  # one right-hand side (a 1-D pushed group): floats throughout
+                (u,), (v,) = B.tolist()
+                return np.array([[(e * u - b * v) / det], [(a * v - c * u) / det]])
             out = np.empty(B.shape)
             out[0] = e * B[0] - b * B[1]
             out[1] = a * B[1] - c * B[0]

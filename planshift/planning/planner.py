@@ -536,6 +536,8 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
 PROJECT_REACH = 0.1
 #: points per scan: 41 over ±PROJECT_REACH is a 5 mm grid, the same again inside a bracket 0.125 mm
 _SCAN_POINTS = 41
+_SCAN_GRID = np.linspace(-PROJECT_REACH, PROJECT_REACH, _SCAN_POINTS)  # the first scan's (read-only)
+_SCAN_GRID.setflags(write=False)
 
 
 def _project(model, b, p0, y_pushed, n):
@@ -563,7 +565,7 @@ def _project(model, b, p0, y_pushed, n):
         X[:, len(p0):] = rest
         return b.F_rows(X)
 
-    ts = np.linspace(-PROJECT_REACH, PROJECT_REACH, _SCAN_POINTS)
+    ts = _SCAN_GRID
     for scan in range(2):
         if scan == 0:
             # the middle of the grid first: a bracket there is nearer 0 than any outside it, so it
