@@ -16,6 +16,7 @@ from planshift.boundary.fit import boundary_from_arrays, boundary_stats, fit_bou
 from planshift.errors import PlanshiftError, SolverError
 from planshift.learning.reach import bin_centre, bin_label
 from planshift.boundary.svm.estimator import BoundarySVM
+from planshift.boundary.svm.kernel import kernel_expansion
 from planshift.mapping.adapters import GroupMap
 
 # push_normal's memo: entries per boundary (a map's refit changes the key, so old
@@ -60,8 +61,6 @@ class Boundary:
         svm = self.svm
         if not hasattr(svm, "_A"):  # not a fitted BoundarySVM: its own method says what is wrong
             return svm.decision_function(X)
-        from planshift.boundary.svm.kernel import kernel_expansion
-
         return kernel_expansion(svm.scaler_.transform(X), svm._A, svm.dual_coef_, svm.sigma_, svm.intercept_)
 
     def gradF(self, x: np.ndarray) -> np.ndarray:
