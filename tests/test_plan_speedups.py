@@ -260,3 +260,150 @@ def test_the_face_a_via_point_pushes_follows_a_refit_of_the_contacts(paper_model
     b.set_contacts(y_prev, y)
     with pytest.raises(UnreachableTargetError):
         _face(m, b, gm, way)
+
+
+def test_the_scalar_two_joint_reach_agrees_with_the_batch_path(monkeypatch):
+    """The few-point solves run point by point in floats (SCALAR_MAX_POINTS): on random sets of 1-16
+    points, in reach and out of it, they give the batch path's angles and residuals to 1e-12 wherever
+    the iteration settles, and the same verdict (residual against HAND_TOL) everywhere."""
+    import planshift.learning.reach_chain as rc
+
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(2).uniform(lo, hi, (600, 2))
+    hr = HandReach(KinematicMap().fit(th, forward(scene, th)))
+    assert hr._w2 is not None  # the paper arm's two joints take the scalar path
+    rng = np.random.default_rng(3)
+    settled = 0
+    for trial in range(120):
+        n = int(rng.integers(1, rc.SCALAR_MAX_POINTS + 1))
+        if trial % 2:
+            P = hr.points[rng.integers(0, len(hr.points), n)] + rng.normal(0, 0.02, (n, 2))
+        else:
+            P = np.array(scene.arm.base) + rng.uniform(-2.0, 2.0, (n, 2))
+        start = hr.tree.query(P, k=1)[1]
+        a_th, a_r, a_still = hr._gauss_newton(P, start, 10)
+        th_s, r_s = hr.solve_many(P)
+        with monkeypatch.context() as mp:
+            mp.setattr(rc, "SCALAR_MAX_POINTS", 0)
+            b_th, b_r, b_still = hr._gauss_newton(P, start, 10)
+            th_b, r_b = hr.solve_many(P)
+        assert np.array_equal(a_still, b_still)
+        ok = ~a_still  # settled: on the map, at a bound or at rest
+        settled += int(ok.sum())
+        assert np.all(np.abs(a_th - b_th)[ok] < 1e-12) and np.all(np.abs(a_r - b_r)[ok] < 1e-12)
+        assert np.array_equal(r_s > HAND_TOL, r_b > HAND_TOL)
+        assert np.all(np.abs(r_s - r_b) < 1e-8)
+    assert settled > 500
+
+
+def test_a_kinematic_map_refitted_in_place_leaves_the_scalar_reach_path():
+    """The scalar path holds the weights as floats; a map refitted after the reach was built must not
+    be solved with the old ones (the batch path reads the map's live weights)."""
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(4).uniform(lo, hi, (400, 2))
+    km = KinematicMap().fit(th, forward(scene, th))
+    hr = HandReach(km)
+    P = forward(scene, th[:3])
+    assert np.all(hr.solve_many(P)[1] < 1e-6)
+    km.fit(th, forward(scene, th) + 0.3)  # every hand point moved by (0.3, 0.3)
+    r = hr.solve_many(P + 0.3)[1]
+    assert np.all(r < 1e-6)
+
+
+def test_a_local_fit_below_the_support_it_needs_is_not_solved_and_dlower_uses_the_global_fit():
+    """``local_one(x, min_support)`` skips the robust fit where the caller would throw it away: it
+    returns None with the support, and the fit itself above it; dlower answers as before on both sides."""
+    from planshift.mapping.adapters import MIN_SUPPORT
+    from planshift.mapping.fitting import damped_pinv_solve
+
+    rng = np.random.default_rng(5)
+    x = np.column_stack([rng.uniform(0.5, 1.5, 200), rng.uniform(-0.2, 0.2, 200), rng.uniform(0.3, 1.2, 200)])
+    du = rng.normal(0, 0.01, (200, 2))
+    gm = GroupMap(bandwidths=(1.2,)).fit(x, du, du[:, :1] + rng.normal(0, 0.002, (200, 1)))
+    dy = np.array([0.01])
+    seen = {True: 0, False: 0}
+    for q in np.vstack([x[:10], x[:10] + [0.6, 0.3, 0.5], x[:10] + [1.5, 0.6, 1.2]]):
+        P, sup = gm.local_one(q, min_support=MIN_SUPPORT)
+        full, sup_full = gm.local_one(q)
+        assert sup == sup_full == gm.support(q)
+        low = sup < MIN_SUPPORT
+        seen[low] += 1
+        assert (P is None) == low
+        if not low:
+            assert np.array_equal(P, full)
+        want = gm.dlower_global(dy) if low else damped_pinv_solve(full, dy, gm.damping)
+        assert np.array_equal(gm.dlower(q[:2], q[2:], dy), want)
+    assert seen[True] >= 5 and seen[False] >= 5
+
+
+def test_the_planners_unchecked_f_is_decision_functions_bit_for_bit(slab):
+    """Boundary.F_rows (the via-point scans' F, without the input checks) computes what the SVM's
+    decision_function computes, row by row, whatever rows share the call."""
+    X = np.random.default_rng(6).uniform([-0.3, -0.1, 0.4], [0.3, 0.1, 0.6], (41, 3))
+    ref = slab.svm.decision_function(X)
+    assert np.array_equal(slab.F_rows(X), ref)
+    assert np.array_equal(np.concatenate([slab.F_rows(X[:16]), slab.F_rows(X[16:])]), ref)
+    empty = Boundary(lower=0, upper=1, pusher=0, pushed=1, pusher_cols=[0, 1], pushed_cols=[2],
+                     svm=BoundarySVM(), f_range=1.0, bin_width=0.1)
+    from planshift.errors import NotFittedError
+    with pytest.raises(NotFittedError):  # an unfitted SVM still says so
+        empty.F_rows(X)
+
+
+def _restarted(hr, P, iterations=10):
+    """The reference restart loop of HandReach.solve_many as it was before the all-in-reach exit."""
+    _, first = hr.tree.query(P, k=1)
+    th, r, moving = hr._gauss_newton(P, first, iterations)
+    idx = hr.tree.query(P, k=4)[1]
+    for k in range(1, 4):
+        held = np.any((th <= hr.lo + 1e-9) | (th >= hr.hi - 1e-9), axis=1) | moving
+        bad = np.flatnonzero((r > HAND_TOL) & held)
+        if not len(bad):
+            break
+        th2, r2, mv2 = hr._gauss_newton(P[bad], idx[bad, k], iterations)
+        better = r2 < r[bad]
+        th[bad[better]], r[bad[better]], moving[bad[better]] = th2[better], r2[better], mv2[better]
+    return th, r
+
+
+def test_hand_reach_restarts_exactly_where_the_reference_loop_does():
+    """solve_many leaves the restart loop at once when every point is in reach; a point just out of it
+    (residual 0.005-0.5, where a restart from the next nearest sample still gains) is restarted as before."""
+    scene = load_scene("paper")
+    lo = np.array([a for a, _ in scene.arm.joint_limits])
+    hi = np.array([b for _, b in scene.arm.joint_limits])
+    th = np.random.default_rng(0).uniform(lo, hi, (600, 2))
+    hr = HandReach(KinematicMap().fit(th, forward(scene, th)))
+    rng = np.random.default_rng(1)
+    P = np.array(scene.arm.base) + rng.uniform(-2, 2, (1500, 2))
+    _, r1, _ = hr._gauss_newton(P, hr.tree.query(P, k=1)[1], 10)
+    near = P[(r1 > HAND_TOL) & (r1 < 0.5)]
+    inside = P[r1 < 1e-6]
+    assert len(near) > 20 and len(inside) > 20
+    gained = 0
+    for S in [near[i:i + 1] for i in range(len(near))] + [inside[:5], np.vstack([inside[:5], near[:2]])]:
+        th_a, r_a = hr.solve_many(S)
+        th_b, r_b = _restarted(hr, S)
+        assert np.array_equal(r_a, r_b) and np.array_equal(th_a, th_b)
+        gained += int(len(S) == 1 and r_a[0] < hr._gauss_newton(S, hr.tree.query(S, k=1)[1], 10)[1][0])
+    assert gained > 0  # some of them gain by a restart: the test sees one skipped
+
+
+def test_solve_small_with_one_right_hand_side_is_the_general_2x2_path_bit_for_bit():
+    """The (2, 1) right-hand side (a 1-D pushed group's local fit) in floats gives the array path's
+    numbers exactly (that path's column for column), and LAPACK's to rounding."""
+    from planshift.mapping.fitting import solve_small
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        M = rng.normal(0, 1, (2, 2))
+        A = M @ M.T + 0.1 * np.eye(2)
+        B = rng.normal(0, 1, (2, 1))
+        one = solve_small(A, B)
+        two = solve_small(A, np.hstack([B, B]))  # the array path (two columns)
+        assert one.shape == (2, 1) and np.array_equal(one[:, 0], two[:, 0])
+        assert np.allclose(one, np.linalg.solve(A, B), rtol=1e-12, atol=1e-12)

@@ -59,9 +59,13 @@ def solve_small(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     if d == 1:
         return B / A[0, 0]
     if d == 2:
-        a, b, c, e = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+        # Python floats: the same IEEE double arithmetic as numpy's scalars, without their overhead
+        (a, b), (c, e) = A.tolist()
         det = a * e - b * c
         if det > 1e-12 * (a * e):  # else singular to working precision: LAPACK says so
+            if B.shape == (2, 1):  # one right-hand side (a 1-D pushed group): floats throughout
+                (u,), (v,) = B.tolist()
+                return np.array([[(e * u - b * v) / det], [(a * v - c * u) / det]])
             out = np.empty(B.shape)
             out[0] = e * B[0] - b * B[1]
             out[1] = a * B[1] - c * B[0]
