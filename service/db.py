@@ -93,6 +93,9 @@ PG_LOCK_WRITE = 0x706C_616E_7368_0002
 PG_LOCK_LOCAL_RUNNER = 0x706C_616E_7368_0003
 
 
+SQLITE_BUSY_TIMEOUT_MS = 30_000  # how long a SQLite write waits for another's lock (sqlite3's ``timeout``)
+
+
 def normalise_url(url: str) -> str:
     """``postgresql://`` and ``postgres://`` mean psycopg 3 (SQLAlchemy's default would be psycopg2)."""
     for prefix in ("postgresql://", "postgres://"):
@@ -126,7 +129,7 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         # now closes every idle connection, the pool's and the one that keeps the WAL
         # (service.store.Store._tx), and the last close checkpoints and deletes the WAL, which gives the
         # space back -- what closing a NullPool connection did.
-        engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
+        engine = sa.create_engine(url, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000, "check_same_thread": False},
                                   poolclass=sa.pool.QueuePool, pool_size=4, max_overflow=12)
 
     wal = [read_only]  # WAL mode is a property of the database file: set (and checked) once
@@ -164,6 +167,70 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         conn.exec_driver_sql("BEGIN" if reading else "BEGIN IMMEDIATE")
 
     return engine
+
+
+def sqlite_statement(stmt: Any) -> tuple[str, dict[str, Any]]:
+    """``stmt`` compiled once for SQLite with named parameters: (SQL, the values it binds itself)."""
+    from sqlalchemy.dialects import sqlite as sqlite_dialect
+
+    compiled = stmt.compile(dialect=sqlite_dialect.dialect(paramstyle="named"))
+    return str(compiled), dict(compiled.params)
+
+
+class SQLiteBusy(Exception):
+    """:func:`sqlite_redoable` with ``wait=False``: another connection holds the write lock; nothing was done."""
+
+
+def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], values: dict[str, Any],
+                    *, wait: bool = True) -> bool:
+    """Run one compiled write (:func:`sqlite_statement`) as a redoable transaction; True if it returned a row.
+
+    What ``Store._tx(redoable=True)`` does -- BEGIN IMMEDIATE, ``synchronous=NORMAL`` (set only when the
+    pooled connection has the other one, as :func:`make_engine`'s begin event does), the statement,
+    COMMIT -- but on the pooled connection's own ``sqlite3`` handle, without SQLAlchemy's Connection,
+    Transaction, event and result layers: those were ~0.5 ms of the ~0.9 ms a plan row cost (issue 13).
+    sqlite3 keeps the statement prepared (its per-connection statement cache).  The commit is the
+    same commit, so a 201 means what it meant.  A driver error is raised as SQLAlchemy would raise it
+    (``sqlalchemy.exc.OperationalError`` ...), which the problem handlers and the full-disk handling know.
+
+    ``wait=False``: :class:`SQLiteBusy` at once, instead of the busy timeout's wait, when another
+    connection holds the write lock (for the event loop's thread: ``service.work``).
+    """
+    sql, constants = statement
+    params = {**constants, **values}
+    fairy = engine.raw_connection()  # from the pool; the connect event's PRAGMAs ran when it was opened
+    try:
+        conn = fairy.driver_connection
+        begun = False
+        try:
+            if fairy.info.get("planshift_sync") != "NORMAL":
+                conn.execute("PRAGMA synchronous=NORMAL")
+                fairy.info["planshift_sync"] = "NORMAL"
+            if wait:
+                conn.execute("BEGIN IMMEDIATE")
+            else:
+                conn.execute("PRAGMA busy_timeout=0")
+                try:
+                    conn.execute("BEGIN IMMEDIATE")
+                except sqlite3.OperationalError as exc:
+                    if exc.sqlite_errorcode & 0xFF == sqlite3.SQLITE_BUSY:
+                        raise SQLiteBusy() from None
+                    raise
+                finally:
+                    conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+            begun = True
+            returned = conn.execute(sql, params).fetchone() is not None
+            conn.execute("COMMIT")
+            return returned
+        except sqlite3.Error as exc:
+            if begun and conn.in_transaction:
+                try:
+                    conn.execute("ROLLBACK")
+                except sqlite3.Error:
+                    fairy.invalidate()  # not usable for the next transaction: the pool opens another
+            raise sa.exc.DBAPIError.instance(sql, params, exc, sqlite3.Error, dialect=engine.dialect) from exc
+    finally:
+        fairy.close()  # back to the pool (its reset-on-return rollback is a no-op outside a transaction)
 
 
 def serialize(conn: Connection) -> None:

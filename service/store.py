@@ -238,13 +238,19 @@ class Store:
                     with conn.begin():
                         yield conn
         except Exception as exc:
-            if self.sqlite and db.is_disk_full(exc):
-                # every idle connection closed (the failed one is back in the pool): the last close
-                # checkpoints and deletes the WAL, so the space the failed write took in it is free again
-                self._release_wal()
-                if self._engine is not None:
-                    self._engine.dispose()
+            self._write_failed(exc)
             raise
+        self._write_went_through()
+
+    def _write_failed(self, exc: BaseException) -> None:
+        if self.sqlite and db.is_disk_full(exc):
+            # every idle connection closed (the failed one is back in the pool): the last close
+            # checkpoints and deletes the WAL, so the space the failed write took in it is free again
+            self._release_wal()
+            if self._engine is not None:
+                self._engine.dispose()
+
+    def _write_went_through(self) -> None:
         if self._holder is None:
             self._hold_wal()  # a write went through again (after a full disk)
 
@@ -440,20 +446,33 @@ class Store:
 
     # ------------------------------------------------------------------ plans
     def create_plan(self, *, model_id: str, request: dict[str, Any], plan: dict[str, Any],
-                    sha256: str | None = None) -> PlanRow:
+                    sha256: str | None = None, wait: bool = True) -> PlanRow:
         """Store a plan of a ready model (with ``sha256``: of that artifact); :class:`ConflictError` if it
         is not.  Returns the row as :meth:`get_plan` would read it back, without reading it back.
 
         One statement, built once (:data:`_PLAN_INSERT`): the row is inserted only if the model is
         ready, and the id it returns says that it was (PostgreSQL's driver reports no row count for it).
+        ``wait=False`` (SQLite): :class:`service.db.SQLiteBusy` instead of waiting for another writer.
         """
         plan_id = new_id("pln")
         request_text, plan_text, now = dumps(request), dumps(finite_json(plan)), time.time()
         values = {"id": plan_id, "model_id": model_id, "request": request_text, "plan": plan_text,
                   "created_at": now, "ready_id": model_id, "ready_sha": sha256}
-        with self._tx(redoable=True) as c:
-            if c.execute(_PLAN_INSERT[sha256 is not None], values).first() is None:
-                raise ConflictError(f"model {model_id} is no longer ready")
+        if self.sqlite:
+            # the same statement, straight on a pooled connection's sqlite3 handle (service.db.sqlite_redoable)
+            try:
+                inserted = db.sqlite_redoable(self.engine, _PLAN_INSERT_SQLITE[sha256 is not None], values, wait=wait)
+            except db.SQLiteBusy:
+                raise
+            except Exception as exc:
+                self._write_failed(exc)
+                raise
+            self._write_went_through()
+        else:
+            with self._tx(redoable=True) as c:
+                inserted = c.execute(_PLAN_INSERT[sha256 is not None], values).first() is not None
+        if not inserted:
+            raise ConflictError(f"model {model_id} is no longer ready")
         return PlanRow(id=plan_id, model_id=model_id, request=json.loads(request_text), plan=json.loads(plan_text),
                        created_at=now)
 
@@ -463,9 +482,13 @@ class Store:
         missing = new_id("warm")
         values = {"id": missing, "model_id": missing, "request": "{}", "plan": "{}", "created_at": 0.0,
                   "ready_id": missing, "ready_sha": missing}
-        with self._tx(redoable=True) as c:
-            for stmt in _PLAN_INSERT:
-                c.execute(stmt, values).all()
+        if self.sqlite:
+            for compiled in _PLAN_INSERT_SQLITE:
+                db.sqlite_redoable(self.engine, compiled, values)
+        else:
+            with self._tx(redoable=True) as c:
+                for stmt in _PLAN_INSERT:
+                    c.execute(stmt, values).all()
         for read in (self.get_model, self.get_plan):
             try:
                 read(missing)
@@ -523,6 +546,8 @@ def _plan_insert(with_sha: bool) -> sa.Insert:
 
 #: the plan insert without and with the artifact check; built once, so a request does not build it again
 _PLAN_INSERT = (_plan_insert(False), _plan_insert(True))
+#: the same two, compiled once for SQLite (named parameters; the constants they bind: 'ready')
+_PLAN_INSERT_SQLITE = tuple(db.sqlite_statement(stmt) for stmt in _PLAN_INSERT)
 
 
 def _snapshot(engine: Engine) -> dict[str, Any]:

@@ -8,7 +8,8 @@ database still has the last word.
 * SQLite keeps its WAL between transactions (an idle connection held), and a write refused for want of
   space lets go of it, so that the failed write's space is free for the next one.
 
-Real SQLite, the real paper model; the transactions are counted by SQLAlchemy's ``begin`` event.
+Real SQLite, the real paper model; the transactions are counted by SQLite's trace callback on
+every connection taken from the pool.
 """
 from __future__ import annotations
 
@@ -63,11 +64,12 @@ def served(tmp_path, artifact):
 
 def test_a_plan_on_a_loaded_model_is_one_transaction_and_answers_the_row_stored(served, state):
     core, rows, _ = served
-    began = []
-    sa.event.listen(core.store.engine, "begin", lambda *_: began.append(1))
+    began = []  # what SQLite itself ran: the plan row goes to SQLite without SQLAlchemy's Connection
+    sa.event.listen(core.store.engine, "checkout", lambda dbapi, *_: dbapi.set_trace_callback(
+        lambda sql: began.append(sql) if sql.startswith("BEGIN") else None))
     obs, joints = state
     prow = core.create_plan(rows[0].id, obs, joints, TARGET)
-    assert len(began) == 1
+    assert began == ["BEGIN IMMEDIATE"]
     assert prow == core.store.get_plan(prow.id)
 
 
