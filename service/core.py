@@ -96,6 +96,20 @@ class FairLock:
             self._owner, self._depth = me, 1
         return self
 
+    def acquire_now(self) -> bool:
+        """Take the lock only if that needs no wait (free, nobody queued, or already this thread's);
+        release it with ``__exit__``.  For the event loop's own thread, which must never block on it."""
+        me = threading.get_ident()
+        with self._cond:
+            if self._owner == me:
+                self._depth += 1
+                return True
+            if self._owner is not None or self._serving != self._next:
+                return False
+            self._next += 1
+            self._owner, self._depth = me, 1
+            return True
+
     def __exit__(self, *exc: object) -> None:
         with self._cond:
             self._depth -= 1

@@ -12,9 +12,11 @@ from __future__ import annotations
 import inspect
 import logging
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from planshift import PlanshiftError
+from service import db
 from service import store as st
 from service.problems import ServiceError
 
@@ -157,24 +159,75 @@ class LibraryWork:
         except st.ConflictError as exc:  # deleted while we planned
             raise ServiceError(409, str(exc), slug="model-not-ready") from None
 
+    def create_plan_now(self, model_id: str, observation: list[float], joints: list[float],
+                        target: dict[str, float]) -> st.PlanRow | Callable[[], st.PlanRow]:
+        """:meth:`create_plan` for the event loop's own thread: the stored row, or, where that would
+        mean waiting, what is left to do, to be run in the thread pool.
+
+        The thread-pool hop was ~7 % of a plan request's server time (py-spy, issue 13), and a plan
+        on a loaded model is a few ms of CPU that the library lock serialises anyway.  But the loop
+        must never block: so only on the embedded store (SQLite, a local file; a PostgreSQL round trip
+        may hang on the network), only for a model this process has loaded (a load takes seconds),
+        only when the library lock is free (a rollout may hold it for seconds), and the plan row's
+        write only when no other writer holds SQLite's lock (else the write goes to the pool).
+        Everything else -- misses, conflicts, refusals -- is :meth:`create_plan` in the pool, as before.
+        """
+        hit = self._cached_ready(model_id) if self.store.sqlite else None
+        if hit is None or not self._library_lock.acquire_now():
+            return lambda: self.create_plan(model_id, observation, joints, target)
+        try:
+            planned = self._plan(hit[0], hit[1], observation, joints, target)
+        except (ServiceError, PlanshiftError) as exc:
+            refusal = exc
+
+            def answer() -> st.PlanRow:  # as create_plan answers a refusal on a cached model
+                self.ready_model_row(model_id)
+                raise refusal
+
+            return answer
+        finally:
+            self._library_lock.__exit__(None, None, None)
+        try:
+            return self._store(hit[0], observation, joints, target, *planned, wait=False)
+        except (db.SQLiteBusy, st.ConflictError):
+            return lambda: self._stored_or_refused(hit[0], observation, joints, target, planned)
+
+    def _stored_or_refused(self, row: st.ModelRow, observation: list[float], joints: list[float],
+                           target: dict[str, float], planned: tuple[dict[str, Any], Any]) -> st.PlanRow:
+        """The rest of :meth:`create_plan_now` in the pool: store what was planned, waiting for the lock."""
+        try:
+            return self._store(row, observation, joints, target, *planned)
+        except st.ConflictError:  # deleted, marked corrupt or relearned since it was cached
+            self._ready.pop(row.id)
+        return self.create_plan(row.id, observation, joints, target)
+
     def _plan_and_store(self, row: st.ModelRow, model: Any, observation: list[float], joints: list[float],
                         target: dict[str, float]) -> st.PlanRow:
         """Plan with ``model`` and store the plan, if ``row`` is still ready with that artifact
         (:class:`service.store.ConflictError` otherwise)."""
+        with self._library_lock:
+            planned = self._plan(row, model, observation, joints, target)
+        return self._store(row, observation, joints, target, *planned)
+
+    def _plan(self, row: st.ModelRow, model: Any, observation: list[float], joints: list[float],
+              target: dict[str, float]) -> tuple[dict[str, Any], Any]:
+        """(the plan as a dict, its Controller); the caller holds the library lock.  An infeasible plan is a 422."""
         self.check_state(row, observation, joints, target)
         from planshift import Controller
         from planshift import plan as make_plan
 
-        with self._library_lock:
-            plan = make_plan(model, observation=observation, joints=joints,
-                             target={int(k): v for k, v in target.items()})
-            plan_dict = plan.to_dict()  # made JSON-safe where it is stored (Store.create_plan)
-            controller = Controller(model, plan)
+        plan = make_plan(model, observation=observation, joints=joints, target={int(k): v for k, v in target.items()})
+        plan_dict = plan.to_dict()  # made JSON-safe where it is stored (Store.create_plan)
+        controller = Controller(model, plan)
         if not plan_dict.get("feasible", True):
             raise ServiceError(422, plan_dict.get("reason") or "the planner found no feasible plan",
                                slug="unreachable-target", reason=plan_dict.get("reason"))
+        return plan_dict, controller
+
+    def _store(self, row: st.ModelRow, observation: list[float], joints: list[float], target: dict[str, float],
+               plan_dict: dict[str, Any], controller: Any, *, wait: bool = True) -> st.PlanRow:
         request = {"observation": observation, "joints": joints, "target": target}
-        prow = self.store.create_plan(model_id=row.id, request=request, plan=plan_dict, sha256=row.sha256)
+        prow = self.store.create_plan(model_id=row.id, request=request, plan=plan_dict, sha256=row.sha256, wait=wait)
         self._controllers.put(prow.id, (0, threading.Lock(), controller))
         return prow
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Response, status
+from starlette.concurrency import run_in_threadpool
 
 from service.deps import CoreDep
 from service.problems import problem_responses
@@ -24,6 +25,16 @@ def public(row: PlanRow) -> PlanPublic:
                       step_url=f"/v1/plans/{row.id}/step")
 
 
+def as_json(doc: PlanPublic, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
+    """``doc`` as the JSON response FastAPI would make of it for ``response_model=PlanPublic`` (pydantic's
+    own serialisation, by alias), made here.  A route that returns a model has FastAPI validate it
+    again against its response model first -- for a sync route in the thread pool, a second hop per
+    request -- which a :class:`Response` skips (issue 13).  The model is built by
+    :class:`PlanPublic` itself, so the document is checked all the same."""
+    return Response(doc.model_dump_json(by_alias=True), status_code=status_code, headers=headers,
+                    media_type="application/json")
+
+
 @router.post(
     "/v1/models/{model_id}/plans",
     status_code=status.HTTP_201_CREATED,
@@ -35,17 +46,19 @@ def public(row: PlanRow) -> PlanPublic:
                      }},
                **problem_responses(400, 401, 404, 409, 413, 422, 500)},
 )
-def create_plan(model_id: ModelId, body: PlanCreate, core: CoreDep, response: Response) -> PlanPublic:
+async def create_plan(model_id: ModelId, body: PlanCreate, core: CoreDep) -> Response:
     """Plan from the current observation and joints to a target; an unreachable target is a 422 with the reason."""
-    row = core.create_plan(model_id, body.observation, body.joints, dict(body.target))
-    response.headers["Location"] = f"/v1/plans/{row.id}"
-    return public(row)
+    # on the loop when nothing needs a wait, else in the thread pool (service.work.LibraryWork.create_plan_now)
+    row = core.create_plan_now(model_id, body.observation, body.joints, dict(body.target))
+    if not isinstance(row, PlanRow):
+        row = await run_in_threadpool(row)
+    return as_json(public(row), status.HTTP_201_CREATED, {"Location": f"/v1/plans/{row.id}"})
 
 
 @router.get("/v1/plans/{plan_id}", response_model=PlanPublic, responses=problem_responses(401, 404, 422, 500))
-def get_plan(plan_id: PlanId, core: CoreDep) -> PlanPublic:
+def get_plan(plan_id: PlanId, core: CoreDep) -> Response:
     """A stored plan."""
-    return public(core.get_plan(plan_id))
+    return as_json(public(core.get_plan(plan_id)))
 
 
 @router.post(
