@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import errno
 import sqlite3
+import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -194,7 +196,8 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
     (``sqlalchemy.exc.OperationalError`` ...), which the problem handlers and the full-disk handling know.
 
     ``wait=False``: :class:`SQLiteBusy` at once, instead of the busy timeout's wait, when another
-    connection holds the write lock (for the event loop's thread: ``service.work``).
+    connection holds the write lock (for the event loop's thread: ``service.work``); and the commit
+    does not checkpoint the WAL (:class:`WalCheckpointer` does that in a thread).
     """
     sql, constants = statement
     params = {**constants, **values}
@@ -220,7 +223,15 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
                     conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
             begun = True
             returned = conn.execute(sql, params).fetchone() is not None
-            conn.execute("COMMIT")
+            if wait:
+                conn.execute("COMMIT")
+            else:  # the commit must not run SQLite's auto-checkpoint (a copy and fsyncs) on the loop
+                pages = conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0]
+                conn.execute("PRAGMA wal_autocheckpoint=0")
+                try:
+                    conn.execute("COMMIT")
+                finally:
+                    conn.execute(f"PRAGMA wal_autocheckpoint={pages}")
             return returned
         except sqlite3.Error as exc:
             if begun and conn.in_transaction:
@@ -231,6 +242,62 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
             raise sa.exc.DBAPIError.instance(sql, params, exc, sqlite3.Error, dialect=engine.dialect) from exc
     finally:
         fairy.close()  # back to the pool (its reset-on-return rollback is a no-op outside a transaction)
+
+
+class WalCheckpointer:
+    """Checkpoints a SQLite WAL in a thread, for the commits :func:`sqlite_redoable` made with
+    ``wait=False`` (which skip SQLite's auto-checkpoint).
+
+    SQLite checkpoints inside the commit that takes the WAL past ``wal_autocheckpoint`` pages: the
+    copy into the database file and its fsyncs stalled 8 of ~1,500 plan commits by 11-115 ms under
+    8 clients (issue 13) -- on the event loop, every request waits.  Here the same threshold is
+    kept by counting commits: every ``wal_autocheckpoint / frames per commit`` of them (the frames
+    per commit measured by each checkpoint, from the WAL frames it reports), one RESTART checkpoint
+    runs on a pooled connection in a daemon thread (never two at a time).  RESTART, not PASSIVE: it
+    holds off writers while it copies, so the next writer starts the WAL from its beginning (a
+    PASSIVE one overlapping a commit leaves the WAL to grow on); an inline write meanwhile finds the
+    lock taken and goes to the thread pool (:class:`SQLiteBusy`), so the loop still never waits.  A
+    checkpoint that fails (busy, short of space) is left to the next one and to SQLite's own
+    auto-checkpoint in every other commit, as a failed auto-checkpoint is.
+    """
+
+    def __init__(self, engine: Callable[[], Engine | None]) -> None:
+        self.engine = engine  # the store's engine while it is open, else None
+        self.commits = 0
+        self.every = 1  # until the first checkpoint has measured the frames a commit writes
+        self.running = False
+        self.done = 0  # checkpoints finished (tests)
+        self._lock = threading.Lock()
+
+    def committed(self) -> None:
+        with self._lock:
+            self.commits += 1
+            if self.running or self.commits < self.every:
+                return
+            self.running, commits, self.commits = True, self.commits, 0
+        threading.Thread(target=self._run, args=(commits,), name="planshift-wal-checkpoint", daemon=True).start()
+
+    def _run(self, commits: int) -> None:
+        every = None
+        try:
+            engine = self.engine()
+            if engine is not None:  # else the store was closed meanwhile
+                fairy = engine.raw_connection()
+                try:
+                    conn = fairy.driver_connection
+                    pages = conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0]
+                    _, frames, _ = conn.execute("PRAGMA wal_checkpoint(RESTART)").fetchone()
+                finally:
+                    fairy.close()
+                if frames > 0 and pages > 0:
+                    every = max(1, int(pages * commits / frames))
+        except Exception:  # noqa: BLE001 - best effort: the next commits try again
+            pass
+        with self._lock:
+            if every is not None:
+                self.every = every
+            self.running = False
+            self.done += 1
 
 
 def serialize(conn: Connection) -> None:

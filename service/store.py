@@ -168,6 +168,7 @@ class Store:
         if self.sqlite:
             self.data_dir.mkdir(parents=True, exist_ok=True)
         self._engine = db.make_engine(self.url)
+        self.checkpointer = db.WalCheckpointer(lambda: self._engine)
         try:
             self.revision = db.migrate(self._engine, self.data_dir if self.sqlite else None)
         except db.SchemaError as exc:
@@ -468,6 +469,8 @@ class Store:
                 self._write_failed(exc)
                 raise
             self._write_went_through()
+            if not wait:
+                self.checkpointer.committed()  # that commit skipped SQLite's auto-checkpoint
         else:
             with self._tx(redoable=True) as c:
                 inserted = c.execute(_PLAN_INSERT[sha256 is not None], values).first() is not None

@@ -1,0 +1,135 @@
+"""The plan route answers on the event loop only when nothing there has to wait (issue 13).
+
+* :meth:`service.core.FairLock.acquire_now` takes the library lock only when that needs no wait;
+* ``Core.create_plan_now`` plans and stores on the calling thread when it can, and otherwise hands
+  back what is left, for the thread pool: with the library lock held by another thread it does not
+  plan, with SQLite's write lock held by another connection it does not wait for it (and stores
+  nothing until the rest is run), and a refusal is answered as :meth:`create_plan` answers it;
+* the commits it makes skip SQLite's auto-checkpoint, so :class:`service.db.WalCheckpointer`
+  checkpoints for them in a thread: the WAL stays within SQLite's own threshold.
+
+Real SQLite, the real paper model, real threads.
+"""
+from __future__ import annotations
+
+import os
+import sqlite3
+import threading
+import time
+
+import pytest
+
+from planshift import UnreachableTargetError
+from service import db
+from service import store as st
+from service.core import FairLock
+from service.problems import ServiceError
+from service.store import PlanRow
+from test_service_plan_path import TARGET, _stored_model, artifact, served, state  # noqa: F401 - fixtures
+
+
+def test_acquire_now_takes_the_lock_only_without_a_wait():
+    lock = FairLock()
+    assert lock.acquire_now() and lock.acquire_now()  # free, then re-entrant
+    lock.__exit__(None, None, None)
+    lock.__exit__(None, None, None)
+    held, release, queued = threading.Event(), threading.Event(), threading.Event()
+
+    def holder() -> None:
+        with lock:
+            held.set()
+            release.wait(10)
+
+    def waiter() -> None:
+        queued.set()
+        with lock:
+            pass
+
+    threads = [threading.Thread(target=holder)]
+    threads[0].start()
+    assert held.wait(10)
+    assert not lock.acquire_now()  # another thread holds it
+    threads.append(threading.Thread(target=waiter))
+    threads[1].start()
+    assert queued.wait(10)
+    release.set()
+    threads[0].join(10)
+    threads[1].join(10)
+    assert lock.acquire_now()  # free again, and nobody left waiting
+    lock.__exit__(None, None, None)
+
+
+def test_the_plan_is_made_here_only_when_nothing_has_to_wait(served, state):
+    core, (row, _), other = served
+    obs, joints = state
+    now = core.create_plan_now(row.id, obs, joints, TARGET)
+    assert isinstance(now, PlanRow) and other.get_plan(now.id) == now
+
+    # the library lock held elsewhere (a rollout, say): not planned here, planned when the rest runs
+    held, release = threading.Event(), threading.Event()
+
+    def rollout() -> None:
+        with core._library_lock:
+            held.set()
+            release.wait(30)
+
+    t = threading.Thread(target=rollout)
+    t.start()
+    assert held.wait(10)
+    try:
+        t0 = time.monotonic()
+        rest = core.create_plan_now(row.id, obs, joints, TARGET)
+        assert callable(rest) and time.monotonic() - t0 < 1.0
+    finally:
+        release.set()
+        t.join(10)
+    assert isinstance(rest(), PlanRow)
+
+    # SQLite's write lock held by another connection: planned, but not stored, and no wait for it
+    plans = len(other.snapshot()["tables"]["plans"])
+    writer = sqlite3.connect(core.store.data_dir / "planshift.sqlite3", isolation_level=None)
+    try:
+        writer.execute("BEGIN IMMEDIATE")
+        t0 = time.monotonic()
+        rest = core.create_plan_now(row.id, obs, joints, TARGET)
+        assert callable(rest) and time.monotonic() - t0 < 1.0  # not the 30 s busy timeout
+        writer.execute("ROLLBACK")
+    finally:
+        writer.close()
+    assert len(other.snapshot()["tables"]["plans"]) == plans
+    stored = rest()
+    assert other.get_plan(stored.id) == stored
+
+    # a refusal is answered in the pool, as create_plan answers it: 422, or what the database says
+    rest = core.create_plan_now(row.id, obs, joints, {"3": 3.0})  # the disc past its rail
+    with pytest.raises(UnreachableTargetError):  # a 422
+        rest()
+    other.mark_corrupt(row.id, row.sha256, "its bytes were altered")
+    rest = core.create_plan_now(row.id, obs, joints, {"3": 3.0})
+    with pytest.raises(ServiceError) as exc:
+        rest()
+    assert (exc.value.status, exc.value.slug) == (409, "model-corrupt")
+
+
+def test_commits_without_the_auto_checkpoint_are_checkpointed_in_a_thread(tmp_path):
+    s = st.Store(tmp_path / "d").open()
+    try:
+        row = _stored_model(s, b"a model's bytes")
+        for _ in range(1500):
+            for wait in (False, True):  # as the plan route does: the thread pool's write waits
+                try:
+                    s.create_plan(model_id=row.id, request={"target": {}}, plan={"feasible": True},
+                                  sha256=row.sha256, wait=wait)
+                    break
+                except db.SQLiteBusy:  # a checkpoint holds the write lock
+                    pass
+        deadline = time.monotonic() + 30
+        while s.checkpointer.running and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert s.checkpointer.done >= 2
+        # ~3 WAL frames a plan row: 1,500 of them would be ~4,500 frames without a checkpoint
+        frame = 24 + s._holder.cursor().execute("PRAGMA page_size").fetchone()[0]
+        pages = s._holder.cursor().execute("PRAGMA wal_autocheckpoint").fetchone()[0]
+        assert os.path.getsize(tmp_path / "d" / "planshift.sqlite3-wal") <= 2 * pages * frame
+    finally:
+        s.close()
