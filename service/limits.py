@@ -104,7 +104,10 @@ class BodyLimitMiddleware:
         deadline = asyncio.get_running_loop().time() + self.timeout
         while True:
             try:
-                message = await asyncio.wait_for(receive(), max(0.0, deadline - asyncio.get_running_loop().time()))
+                # a deadline on the running task, not wait_for's: that wraps receive() in a task of its
+                # own, ~36 us of every request with a body (issue 13)
+                async with asyncio.timeout_at(deadline):
+                    message = await receive()
             except TimeoutError:
                 await send_problem(scope, send, 408, "Request Timeout",
                                    f"The request body did not arrive within {self.timeout:g} s.", "body-timeout")

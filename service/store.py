@@ -456,7 +456,11 @@ class Store:
         ``wait=False`` (SQLite): :class:`service.db.SQLiteBusy` instead of waiting for another writer.
         """
         plan_id = new_id("pln")
-        request_text, plan_text, now = dumps(request), dumps(finite_json(plan)), time.time()
+        try:  # the library's plan is JSON already, as a rule: finite_json's walk only when it is not (the
+            plan_text = dumps(plan)  # same text then, but for the order of non-string keys, which JSON has not)
+        except (TypeError, ValueError):  # a numpy value, or NaN/inf
+            plan_text = dumps(finite_json(plan))
+        request_text, now = dumps(request), time.time()
         values = {"id": plan_id, "model_id": model_id, "request": request_text, "plan": plan_text,
                   "created_at": now, "ready_id": model_id, "ready_sha": sha256}
         if self.sqlite:
