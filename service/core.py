@@ -214,6 +214,7 @@ class Core(LibraryWork, Preloading):
         self._submit_lock = threading.Lock()
         self._models = _LRU(settings.model_cache_size)
         self._ready = _LRU(settings.model_cache_size)  # id -> the ready row of the model in _models
+        self._plan_seconds = _LRU(settings.model_cache_size)  # id -> its plans' recent cost (create_plan_now)
         self._controllers = _LRU(settings.plan_cache_size)
         self._figures = _LRU(8)
         self.last_disk_full = 0.0  # monotonic time of the last write refused for want of space

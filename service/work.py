@@ -12,6 +12,7 @@ from __future__ import annotations
 import inspect
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -21,6 +22,11 @@ from service import store as st
 from service.problems import ServiceError
 
 log = logging.getLogger("planshift.service")
+
+#: a model whose recent plans took longer than this (wall seconds) is planned in the thread pool, not
+#: on the event loop: the loop stays free for other requests while a slow plan runs (a 4-joint arm,
+#: a long chain, much data). Paper plans take 2-8 ms; the first plan on a model is run in the pool.
+INLINE_PLAN_MAX_S = 0.02
 
 
 def n_observations(scene: dict[str, Any]) -> int:
@@ -34,13 +40,14 @@ def n_joints(scene: dict[str, Any]) -> int:
 class LibraryWork:
     """Needs ``self.store``, ``self.settings``, the LRUs ``self._models`` (id -> (sha256, Model)),
     ``self._ready`` (id -> the ready row of the cached Model), ``self._controllers`` and
-    ``self._figures``, ``self._library_lock``, ``self._rollouts`` and ``wait_loading``
+    ``self._figures``, ``self._plan_seconds`` (id -> recent plan cost), ``self._library_lock``, ``self._rollouts`` and ``wait_loading``
     (:class:`service.preload.Preloading`)."""
 
     store: Any
     settings: Any
     _models: Any
     _ready: Any
+    _plan_seconds: Any
     _controllers: Any
     _figures: Any
     _library_lock: Any
@@ -167,13 +174,15 @@ class LibraryWork:
         The thread-pool hop was ~7 % of a plan request's server time (py-spy, issue 13), and a plan
         on a loaded model is a few ms of CPU that the library lock serialises anyway.  But the loop
         must never block: so only on the embedded store (SQLite, a local file; a PostgreSQL round trip
-        may hang on the network), only for a model this process has loaded (a load takes seconds),
+        may hang on the network), only for a model this process has loaded (a load takes seconds) whose recent plans were
+        quick (INLINE_PLAN_MAX_S; a model's first plan goes to the pool),
         only when the library lock is free (a rollout may hold it for seconds), and the plan row's
         write only when no other writer holds SQLite's lock (else the write goes to the pool).
         Everything else -- misses, conflicts, refusals -- is :meth:`create_plan` in the pool, as before.
         """
         hit = self._cached_ready(model_id) if self.store.sqlite else None
-        if hit is None or not self._library_lock.acquire_now():
+        if hit is None or (self._plan_seconds.get(model_id) or float("inf")) > INLINE_PLAN_MAX_S \
+                or not self._library_lock.acquire_now():
             return lambda: self.create_plan(model_id, observation, joints, target)
         try:
             planned = self._plan(hit[0], hit[1], observation, joints, target)
@@ -216,7 +225,14 @@ class LibraryWork:
         from planshift import Controller
         from planshift import plan as make_plan
 
-        plan = make_plan(model, observation=observation, joints=joints, target={int(k): v for k, v in target.items()})
+        t0 = time.perf_counter()
+        try:
+            plan = make_plan(model, observation=observation, joints=joints, target={int(k): v for k, v in target.items()})
+        finally:
+            # a slow plan sends the model's next plans to the pool at once; the cost decays by half per
+            # plan, so a model back to fast plans returns to the loop after a few (create_plan_now)
+            took = time.perf_counter() - t0
+            self._plan_seconds.put(row.id, max(took, 0.5 * (self._plan_seconds.get(row.id) or took)))
         plan_dict = plan.to_dict()  # made JSON-safe where it is stored (Store.create_plan)
         controller = Controller(model, plan)
         if not plan_dict.get("feasible", True):

@@ -62,6 +62,9 @@ def test_acquire_now_takes_the_lock_only_without_a_wait():
 def test_the_plan_is_made_here_only_when_nothing_has_to_wait(served, state):
     core, (row, _), other = served
     obs, joints = state
+    core._plan_seconds.pop(row.id)  # a plan of unknown cost (the model's first) runs in the pool
+    first = core.create_plan_now(row.id, obs, joints, TARGET)
+    assert callable(first) and isinstance(first(), PlanRow)
     now = core.create_plan_now(row.id, obs, joints, TARGET)
     assert isinstance(now, PlanRow) and other.get_plan(now.id) == now
 
@@ -109,6 +112,24 @@ def test_the_plan_is_made_here_only_when_nothing_has_to_wait(served, state):
     with pytest.raises(ServiceError) as exc:
         rest()
     assert (exc.value.status, exc.value.slug) == (409, "model-corrupt")
+
+
+def test_a_model_whose_plans_are_slow_is_planned_in_the_pool_until_they_are_fast_again(served, state):
+    """A plan as slow as 1 s would hold every other request for that long on the loop: the model's
+    next plans go to the pool, and come back to the loop once its plans' cost has decayed below
+    INLINE_PLAN_MAX_S (halved per plan: seven fast plans from 1 s)."""
+    from service.work import INLINE_PLAN_MAX_S
+
+    core, (row, _), other = served
+    obs, joints = state
+    core._plan_seconds.put(row.id, 1.0)
+    pooled = 0
+    while not isinstance(rest := core.create_plan_now(row.id, obs, joints, TARGET), PlanRow):
+        assert isinstance(rest(), PlanRow)
+        pooled += 1
+        assert pooled < 20
+    assert pooled >= 5 and core._plan_seconds.get(row.id) <= INLINE_PLAN_MAX_S
+    assert other.get_plan(rest.id) == rest
 
 
 def test_commits_without_the_auto_checkpoint_are_checkpointed_in_a_thread(tmp_path):
