@@ -309,6 +309,22 @@ def test_real_hard_dual_is_certified_by_a_working_set_restart():
     assert int(np.sum(sol.w > 1e-9 * sol.w.max())) == 6
 
 
+def test_a_working_set_that_holds_every_candidate_is_tight_and_certified():
+    """Issue 13: once the candidates fit, a round keeps only points with margin < 1 + TIGHT_SLACK
+    (no slack band, no anchors: ADMM's cost is finding the w_k at the bound 0), and the rounds
+    still end certified with the full QP's F.  paper-like data, nu = 1000, working sets of 200."""
+    from planshift.boundary.svm.core import TIGHT_SLACK
+    X, d = paper_like_boundary_data(700, seed=11)
+    ours = BoundarySVM(sigma=0.7, nu=1000.0, max_points=200, random_state=0).fit(X, d)
+    full = BoundarySVM(sigma=0.7, nu=1000.0, max_points=None, random_state=0).fit(X, d)
+    rep = ours.reduction_
+    assert rep["certified"] and not rep["subsampled"] and rep["left_out_violating"] == 0, rep
+    margin = d * ours.decision_function(X)
+    # the final set: the support vectors and the few points within TIGHT_SLACK of the margin
+    assert rep["n_support"] <= rep["n_working"] <= int(np.sum(margin < 1.0 + TIGHT_SLACK)), rep
+    assert np.abs(ours.decision_function(X) - full.decision_function(X)).max() < 1e-6
+
+
 # ----------------------------------------------------------------------- vs libsvm
 def test_balanced_accuracy_not_below_libsvm_on_paper_data():
     from sklearn import svm as sklearn_svm  # a declared test dependency: missing fails, never skips

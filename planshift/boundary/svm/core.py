@@ -34,6 +34,15 @@ ANCHOR_FRACTION = 0.1   # share of the budget for anchors beyond the margin
 # the fit from 4.4 to 2.1 s; -0.2 took more rounds).
 NYSTROEM_SLACK = 0.0
 NU_LADDER = 3  # decades of nu the stand-in climbs before the first nu of a fit
+# A working set that holds every candidate is solved without slack points and
+# anchors (ours, issue 13): only the points with margin < 1 + this under the
+# previous F.  ADMM's cost on these duals is finding which w_k sit at the bound
+# w_k = 0: the 4x paper learn's B_01 dual took 1,500 iterations on 917 points
+# (600 support vectors) and 75 on its support alone.  Points the tight set leaves
+# out are checked by the certificate on all n points as before, and violators
+# join the next round; B_01 at 4x: 14.1 -> 5.2 s, the same certified F (1e-9).
+# When the candidates do not fit, the set keeps SLACK and the anchors.
+TIGHT_SLACK = 0.02
 # Iteration cap of a refinement round (typical: 50-2500; see fit_dual_path).
 LENIENT_MAX_ITER = 5000
 # Round 0 only ranks points for round 1: it may stop at a looser KKT residual.
@@ -329,6 +338,15 @@ class _Rounds:
     final: bool
 
 
+def _next_set(cfg: _Rounds, margin: np.ndarray, budget: int, slack: float) -> WorkingSet:
+    """The next working set: the tight one (see TIGHT_SLACK) if it holds every candidate."""
+    tight = refine_working_set(margin, cfg.d, budget, cfg.key, min(TIGHT_SLACK, slack), 0.0,
+                               cfg.near_fraction)
+    if tight.exact:
+        return tight
+    return refine_working_set(margin, cfg.d, budget, cfg.key, slack, ANCHOR_FRACTION, cfg.near_fraction)
+
+
 def _fit_from_nystroem(cfg: _Rounds, nus, rng) -> list[DualFit]:
     """Working-set rounds started from the Nystroem primal's margins (see ``start``)."""
     S, d, c = cfg.S, cfg.d, cfg.c
@@ -341,8 +359,7 @@ def _fit_from_nystroem(cfg: _Rounds, nus, rng) -> list[DualFit]:
     out = []
     for nu, theta in zip(nus, thetas):
         m = d * (P @ theta)
-        ws = refine_working_set(m, d, int(cfg.max_points), cfg.key, NYSTROEM_SLACK, ANCHOR_FRACTION,
-                                cfg.near_fraction)
+        ws = _next_set(cfg, m, int(cfg.max_points), NYSTROEM_SLACK)
         # the squared hinge's primal-dual relation, w_k = nu c_k xi_k (per kept point)
         init = nu * c[ws.index] * ws.multiplicity * np.maximum(0.0, 1.0 - m[ws.index])
         Kw = gaussian_kernel(S[ws.index], S[ws.index], cfg.sigma)
@@ -386,7 +403,7 @@ def _rounds(cfg: _Rounds, nu: float, ws: WorkingSet, sol, r: int) -> DualFit:
             w = sol.w
             continue  # sol now passes is_optimal (or solve raised)
         budget = int(max_points)
-        ws_new = refine_working_set(m, d, budget, key, slack, ANCHOR_FRACTION, near_fraction)
+        ws_new = _next_set(cfg, m, budget, slack)
         if good and _settled(ws, ws_new):
             break  # settled: the next QP would be (almost) the same one
         while True:
