@@ -184,7 +184,7 @@ class SQLiteBusy(Exception):
 
 
 def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], values: dict[str, Any],
-                    *, wait: bool = True) -> bool:
+                    *, wait: bool = True, checkpoint: bool | None = None) -> bool:
     """Run one compiled write (:func:`sqlite_statement`) as a redoable transaction; True if it returned a row.
 
     What ``Store._tx(redoable=True)`` does -- BEGIN IMMEDIATE, ``synchronous=NORMAL`` (set only when the
@@ -197,8 +197,12 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
 
     ``wait=False``: :class:`SQLiteBusy` at once, instead of the busy timeout's wait, when another
     connection holds the write lock (for the event loop's thread: ``service.work``); and the commit
-    does not checkpoint the WAL (:class:`WalCheckpointer` does that in a thread).
+    does not checkpoint the WAL (:class:`WalCheckpointer` does that in a thread) -- unless
+    ``checkpoint`` is True: then SQLite's own auto-checkpoint stays on in this commit, as it is with
+    ``wait=True`` (``checkpoint=None`` means ``wait``).
     """
+    if checkpoint is None:
+        checkpoint = wait
     sql, constants = statement
     params = {**constants, **values}
     fairy = engine.raw_connection()  # from the pool; the connect event's PRAGMAs ran when it was opened
@@ -223,7 +227,7 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
                     conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
             begun = True
             returned = conn.execute(sql, params).fetchone() is not None
-            if wait:
+            if checkpoint:
                 conn.execute("COMMIT")
             else:  # the commit must not run SQLite's auto-checkpoint (a copy and fsyncs) on the loop
                 pages = conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0]
@@ -259,6 +263,12 @@ class WalCheckpointer:
     lock taken and goes to the thread pool (:class:`SQLiteBusy`), so the loop still never waits.  A
     checkpoint that fails (busy, short of space) is left to the next one and to SQLite's own
     auto-checkpoint in every other commit, as a failed auto-checkpoint is.
+
+    The plan route's inline commits keep SQLite's auto-checkpoint on (``Store.create_plan``
+    passes ``checkpoint=True``), and this thread runs at half the threshold, ahead of it, so the
+    commits seldom find a WAL to copy.  Skipping the auto-checkpoint altogether let the WAL grow
+    without bound on a busy machine (a RESTART that never found the write lock free: 15-20 MB after
+    1,500 commits in ``test_service_plan_inline`` under CPU contention, 8 MB being the bound).
     """
 
     def __init__(self, engine: Callable[[], Engine | None]) -> None:
@@ -290,7 +300,7 @@ class WalCheckpointer:
                 finally:
                     fairy.close()
                 if frames > 0 and pages > 0:
-                    every = max(1, int(pages * commits / frames))
+                    every = max(1, int(pages * commits / frames) // 2)  # ahead of the auto-checkpoint
         except Exception:  # noqa: BLE001 - best effort: the next commits try again
             pass
         with self._lock:

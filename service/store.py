@@ -466,7 +466,8 @@ class Store:
         if self.sqlite:
             # the same statement, straight on a pooled connection's sqlite3 handle (service.db.sqlite_redoable)
             try:
-                inserted = db.sqlite_redoable(self.engine, _PLAN_INSERT_SQLITE[sha256 is not None], values, wait=wait)
+                inserted = db.sqlite_redoable(self.engine, _PLAN_INSERT_SQLITE[sha256 is not None], values,
+                                              wait=wait, checkpoint=True)
             except db.SQLiteBusy:
                 raise
             except Exception as exc:
@@ -474,7 +475,7 @@ class Store:
                 raise
             self._write_went_through()
             if not wait:
-                self.checkpointer.committed()  # that commit skipped SQLite's auto-checkpoint
+                self.checkpointer.committed()  # checkpoints ahead of that commit's auto-checkpoint
         else:
             with self._tx(redoable=True) as c:
                 inserted = c.execute(_PLAN_INSERT[sha256 is not None], values).first() is not None

@@ -5,8 +5,8 @@
   back what is left, for the thread pool: with the library lock held by another thread it does not
   plan, with SQLite's write lock held by another connection it does not wait for it (and stores
   nothing until the rest is run), and a refusal is answered as :meth:`create_plan` answers it;
-* the commits it makes skip SQLite's auto-checkpoint, so :class:`service.db.WalCheckpointer`
-  checkpoints for them in a thread: the WAL stays within SQLite's own threshold.
+* :class:`service.db.WalCheckpointer` checkpoints in a thread ahead of the commits' own
+  auto-checkpoint: the WAL stays within twice SQLite's threshold, on a busy machine too.
 
 Real SQLite, the real paper model, real threads.
 """
@@ -132,7 +132,7 @@ def test_a_model_whose_plans_are_slow_is_planned_in_the_pool_until_they_are_fast
     assert other.get_plan(rest.id) == rest
 
 
-def test_commits_without_the_auto_checkpoint_are_checkpointed_in_a_thread(tmp_path):
+def test_inline_commits_are_checkpointed_in_a_thread_and_the_wal_stays_bounded(tmp_path):
     s = st.Store(tmp_path / "d").open()
     try:
         row = _stored_model(s, b"a model's bytes")
