@@ -184,7 +184,7 @@ class SQLiteBusy(Exception):
 
 
 def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], values: dict[str, Any],
-                    *, wait: bool = True, checkpoint: bool | None = None) -> bool:
+                    *, wait: bool = True) -> bool:
     """Run one compiled write (:func:`sqlite_statement`) as a redoable transaction; True if it returned a row.
 
     What ``Store._tx(redoable=True)`` does -- BEGIN IMMEDIATE, ``synchronous=NORMAL`` (set only when the
@@ -196,13 +196,9 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
     (``sqlalchemy.exc.OperationalError`` ...), which the problem handlers and the full-disk handling know.
 
     ``wait=False``: :class:`SQLiteBusy` at once, instead of the busy timeout's wait, when another
-    connection holds the write lock (for the event loop's thread: ``service.work``); and the commit
-    does not checkpoint the WAL (:class:`WalCheckpointer` does that in a thread) -- unless
-    ``checkpoint`` is True: then SQLite's own auto-checkpoint stays on in this commit, as it is with
-    ``wait=True`` (``checkpoint=None`` means ``wait``).
+    connection holds the write lock (for the event loop's thread: ``service.work``).  The commit keeps
+    SQLite's auto-checkpoint either way; :class:`WalCheckpointer` runs ahead of it in a thread.
     """
-    if checkpoint is None:
-        checkpoint = wait
     sql, constants = statement
     params = {**constants, **values}
     fairy = engine.raw_connection()  # from the pool; the connect event's PRAGMAs ran when it was opened
@@ -227,15 +223,7 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
                     conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
             begun = True
             returned = conn.execute(sql, params).fetchone() is not None
-            if checkpoint:
-                conn.execute("COMMIT")
-            else:  # the commit must not run SQLite's auto-checkpoint (a copy and fsyncs) on the loop
-                pages = conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0]
-                conn.execute("PRAGMA wal_autocheckpoint=0")
-                try:
-                    conn.execute("COMMIT")
-                finally:
-                    conn.execute(f"PRAGMA wal_autocheckpoint={pages}")
+            conn.execute("COMMIT")
             return returned
         except sqlite3.Error as exc:
             if begun and conn.in_transaction:
@@ -249,24 +237,20 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
 
 
 class WalCheckpointer:
-    """Checkpoints a SQLite WAL in a thread, for the commits :func:`sqlite_redoable` made with
-    ``wait=False`` (which skip SQLite's auto-checkpoint).
+    """Checkpoints a SQLite WAL in a thread, ahead of the auto-checkpoint of the event loop's commits.
 
     SQLite checkpoints inside the commit that takes the WAL past ``wal_autocheckpoint`` pages: the
     copy into the database file and its fsyncs stalled 8 of ~1,500 plan commits by 11-115 ms under
-    8 clients (issue 13) -- on the event loop, every request waits.  Here the same threshold is
-    kept by counting commits: every ``wal_autocheckpoint / frames per commit`` of them (the frames
+    8 clients (issue 13) -- on the event loop, every request waits.  Here half that threshold is
+    kept by counting commits: every ``wal_autocheckpoint / frames per commit / 2`` of them (the frames
     per commit measured by each checkpoint, from the WAL frames it reports), one RESTART checkpoint
     runs on a pooled connection in a daemon thread (never two at a time).  RESTART, not PASSIVE: it
     holds off writers while it copies, so the next writer starts the WAL from its beginning (a
     PASSIVE one overlapping a commit leaves the WAL to grow on); an inline write meanwhile finds the
     lock taken and goes to the thread pool (:class:`SQLiteBusy`), so the loop still never waits.  A
     checkpoint that fails (busy, short of space) is left to the next one and to SQLite's own
-    auto-checkpoint in every other commit, as a failed auto-checkpoint is.
-
-    The plan route's inline commits keep SQLite's auto-checkpoint on (``Store.create_plan``
-    passes ``checkpoint=True``), and this thread runs at half the threshold, ahead of it, so the
-    commits seldom find a WAL to copy.  Skipping the auto-checkpoint altogether let the WAL grow
+    auto-checkpoint, which every commit keeps: running ahead of it, this thread leaves the commits
+    seldom a WAL to copy.  Skipping the commits' auto-checkpoint altogether let the WAL grow
     without bound on a busy machine (a RESTART that never found the write lock free: 15-20 MB after
     1,500 commits in ``test_service_plan_inline`` under CPU contention, 8 MB being the bound).
     """

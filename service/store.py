@@ -466,8 +466,7 @@ class Store:
         if self.sqlite:
             # the same statement, straight on a pooled connection's sqlite3 handle (service.db.sqlite_redoable)
             try:
-                inserted = db.sqlite_redoable(self.engine, _PLAN_INSERT_SQLITE[sha256 is not None], values,
-                                              wait=wait, checkpoint=True)
+                inserted = db.sqlite_redoable(self.engine, _PLAN_INSERT_SQLITE[sha256 is not None], values, wait=wait)
             except db.SQLiteBusy:
                 raise
             except Exception as exc:
@@ -475,7 +474,7 @@ class Store:
                 raise
             self._write_went_through()
             if not wait:
-                self.checkpointer.committed()  # checkpoints ahead of that commit's auto-checkpoint
+                self.checkpointer.committed()  # a thread checkpoints ahead of the loop's commits
         else:
             with self._tx(redoable=True) as c:
                 inserted = c.execute(_PLAN_INSERT[sha256 is not None], values).first() is not None
