@@ -114,15 +114,18 @@ def test_the_plan_is_made_here_only_when_nothing_has_to_wait(served, state):
     assert (exc.value.status, exc.value.slug) == (409, "model-corrupt")
 
 
-def test_a_model_whose_plans_are_slow_is_planned_in_the_pool_until_they_are_fast_again(served, state):
-    """A plan as slow as 1 s would hold every other request for that long on the loop: the model's
+def test_a_model_whose_plans_are_slow_is_planned_in_the_pool_until_they_are_fast_again(served, state, monkeypatch):
+    """A plan as slow as 32 s would hold every other request for that long on the loop: the model's
     next plans go to the pool, and come back to the loop once its plans' cost has decayed below
-    INLINE_PLAN_MAX_S (halved per plan: seven fast plans from 1 s)."""
-    from service.work import INLINE_PLAN_MAX_S
+    INLINE_PLAN_MAX_S (halved per plan: five plans from 32 s to a bound of 1 s, set here so that the
+    real plans, a few ms, stay below it on a busy machine too)."""
+    import service.work
 
+    monkeypatch.setattr(service.work, "INLINE_PLAN_MAX_S", 1.0)
+    INLINE_PLAN_MAX_S = service.work.INLINE_PLAN_MAX_S
     core, (row, _), other = served
     obs, joints = state
-    core._plan_seconds.put(row.id, 1.0)
+    core._plan_seconds.put(row.id, 32.0)
     pooled = 0
     while not isinstance(rest := core.create_plan_now(row.id, obs, joints, TARGET), PlanRow):
         assert isinstance(rest(), PlanRow)
