@@ -407,3 +407,18 @@ def test_solve_small_with_one_right_hand_side_is_the_general_2x2_path_bit_for_bi
         two = solve_small(A, np.hstack([B, B]))  # the array path (two columns)
         assert one.shape == (2, 1) and np.array_equal(one[:, 0], two[:, 0])
         assert np.allclose(one, np.linalg.solve(A, B), rtol=1e-12, atol=1e-12)
+
+
+def test_the_object_polygon_with_the_planners_quantiles_is_numpys(paper_model, monkeypatch):
+    """object_polygon takes its medians and percentiles from planshift.quantile (one sort, no numpy
+    argument handling): the polygon is the one numpy's own functions give, certain or not."""
+    import planshift.planning.approach as approach
+    from planshift.world.simulator import World
+
+    y = World(paper_model.scene).reset(seed=3).y
+    b = paper_model.boundary_between(0, 1)
+    fast = [approach.object_polygon(paper_model, b, y, certain=c) for c in (True, False)]
+    monkeypatch.setattr(approach, "median", lambda x: float(np.median(x)))
+    monkeypatch.setattr(approach, "percentiles", lambda x, qs: [float(np.percentile(x, q)) for q in qs])
+    slow = [approach.object_polygon(paper_model, b, y, certain=c) for c in (True, False)]
+    assert all(np.array_equal(f, s) for f, s in zip(fast, slow))

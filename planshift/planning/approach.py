@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from planshift.quantile import median, percentiles
+
 
 def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and radius of a disc enclosing every observed contact, moved to the object's position."""
@@ -62,27 +64,28 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
     along, across = pts @ ax, pts @ lat
     free = _free_hand(model, b, y)
     f_along, f_across = free @ ax, free @ lat
-    lo_l, hi_l = np.percentile(across, [1, 99])
-    faces = {s: float(np.median(along[sign == s])) for s in (1.0, -1.0) if np.count_nonzero(sign == s)}
+    lo_l, hi_l = percentiles(across, (1, 99))
+    sides = {s: sign == s for s in (1.0, -1.0)}
+    faces = {s: median(along[m]) for s, m in sides.items() if m.any()}
     # a face's spread: its contacts' 10-90 % range along the axis (pushes are labelled a step or two
     # late, so contacts scatter a little inside the object)
-    spread = {s: max(0.01, float(np.subtract(*np.percentile(along[sign == s], [90, 10])))) for s in faces}
+    spread = {s: max(0.01, float(np.subtract(*percentiles(along[sides[s]], (90, 10))))) for s in faces}
     if len(faces) == 2 and faces[-1.0] - faces[1.0] <= max(spread.values()):
         # the "−" face (pushed from the high side) at or below the "+" face is no face: a few
         # spurious push labels under noise; the face with more contacts is the object's
-        weak = min(faces, key=lambda v: np.count_nonzero(sign == v))
+        weak = min(faces, key=lambda v: np.count_nonzero(sides[v]))
         del faces[weak]
     if len(faces) == 2:
         lo_a, hi_a = faces[1.0], faces[-1.0]  # "+" pushes from the low side, "−" from the high side
     else:
         (s, face), = faces.items()
-        c_lo, c_hi = np.percentile(across[sign == s], [25, 75])  # the face's middle, not its edges
+        c_lo, c_hi = percentiles(across[sides[s]], (25, 75))  # the face's middle, not its edges
         behind = s * (f_along - face)  # how far into the object's side of the face
         # a free hand "behind" the face by less than the face's spread is at the face (the last
         # free steps before a late push label): it would make a sliver of the object, that a
         # route then cuts through
         mid = (f_across >= c_lo) & (f_across <= c_hi) & (behind > spread[s])
-        depth = float(np.percentile(behind[mid], 5)) if np.count_nonzero(mid) >= 5 else float(hi_l - lo_l)
+        depth = percentiles(behind[mid], (5,))[0] if np.count_nonzero(mid) >= 5 else float(hi_l - lo_l)
         lo_a, hi_a = (face, face + depth) if s > 0 else (face - depth, face)
     if hi_a < lo_a:
         lo_a, hi_a = hi_a, lo_a
@@ -90,8 +93,8 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
         q = 0.25 * (hi_a - lo_a)
         mid = (f_along >= lo_a + q) & (f_along <= hi_a - q)
         above, below = f_across[mid & (f_across > hi_l)], f_across[mid & (f_across < lo_l)]
-        hi_l = float(np.percentile(above, 5)) if len(above) >= 5 else hi_l
-        lo_l = float(np.percentile(below, 95)) if len(below) >= 5 else lo_l
+        hi_l = percentiles(above, (5,))[0] if len(above) >= 5 else hi_l
+        lo_l = percentiles(below, (95,))[0] if len(below) >= 5 else lo_l
     return np.array([lo_a * ax + lo_l * lat, hi_a * ax + lo_l * lat, hi_a * ax + hi_l * lat, lo_a * ax + hi_l * lat])
 
 
