@@ -43,6 +43,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+import math
 
 import numpy as np
 
@@ -50,6 +51,7 @@ from planshift.errors import InvalidInputError, ModelFormatError
 from planshift.modes.records import StepRecords
 
 REST_KEEP = 1000  # samples of a rest stretch kept (bounded memory and change-point cost)
+_U = 2.0 ** -53  # unit round-off of a float64
 
 
 def robust_noise_scale(y_still, *, pool: bool = True, pool_pvalue: float = 1e-3) -> np.ndarray:
@@ -215,6 +217,41 @@ class MotionTest:
         self.pending: list[PendingMove] = []
         self.n_conf = np.zeros(self.ell, dtype=np.int64)
         self.fresh = np.ones(self.ell, dtype=bool)
+        # running sums of each rest stretch: (the list they belong to, its length, Σy, Σ|y|)
+        self._sums: list[tuple[list[float], int, float, float] | None] = [None] * self.ell
+
+    def _surely_at_rest(self, j: int, rest: list[float], yj: float, rest_thr: float) -> bool:
+        """The rest test cannot fire: |yj − mean(rest)| ≤ rest_thr with room for round-off.
+
+        The mean is taken from a running (sequential) sum; numpy's pairwise sum of the same
+        samples differs from it by at most 2·n·u·Σ|y| (u the unit round-off), so when the
+        deviation clears the threshold by more than a bound on that (and on the roundings
+        of the division and the difference), the exact test — ``np.mean(rest)`` as before —
+        gives the same answer.  Otherwise the caller takes the exact mean.
+        """
+        n = len(rest)
+        c = self._sums[j]
+        if c is None or c[0] is not rest or c[1] != n:
+            tot = tot_abs = 0.0
+            for v in rest:
+                tot += v
+                tot_abs += abs(v)
+        else:
+            tot, tot_abs = c[2], c[3]
+        self._sums[j] = (rest, n, tot, tot_abs)
+        dev = abs(yj - tot / n)
+        return dev + 8.0 * _U * (tot_abs + abs(yj) + dev) + 1e-300 < rest_thr
+
+    def _rest_append(self, j: int, rest: list[float], yj: float) -> None:
+        """yj joins variable j's rest stretch (a long rest keeps its last ``REST_KEEP`` samples)."""
+        rest.append(yj)
+        c = self._sums[j]
+        if c is not None and c[0] is rest and c[1] == len(rest) - 1:
+            self._sums[j] = (rest, c[1] + 1, c[2] + yj, c[3] + abs(yj))
+        if len(rest) > 2 * REST_KEEP:  # a long rest: its level is known well enough
+            del rest[:REST_KEEP]
+            self.rest_b[j] += REST_KEEP
+            self._sums[j] = None
 
     def confirm(self, records: StepRecords, e: int, j: int, new_conf: list[int]) -> None:
         """Record j's move in record e as persistent (once)."""
@@ -264,12 +301,13 @@ class MotionTest:
         # 1. persistence of earlier moves: evidence once the new level held for
         # ``persist_steps`` more samples; a return to the old level marks a spike
         keep, spiked = [], {}
+        yl, sl = y.tolist(), sig.tolist()
         for p in self.pending:
             j = p.var
             if j in spiked:
                 continue
-            thr = max(self.persistence_factor * sig[j] * np.sqrt(1.0 + 1.0 / p.rest_n), 0.5 * fl)
-            if abs(y[j] - p.rest_mean) <= thr:
+            thr = max(self.persistence_factor * sl[j] * math.sqrt(1.0 + 1.0 / p.rest_n), 0.5 * fl)
+            if abs(yl[j] - p.rest_mean) <= thr:
                 spiked[j] = p
                 continue
             p.held += 1
@@ -289,59 +327,72 @@ class MotionTest:
             later = np.flatnonzero(M[e:t, j]) + e
             M[later, j] = False
             dirty.update(later.tolist())
-            self.rest[j] = list(p.rest) + [float(y[j])]
+            self.rest[j] = list(p.rest) + [yl[j]]
             self.rest_b[j] = p.rest_start
         skip = set(j for j in spiked if var_group[j] != 0)
 
-        # 2. motion test (III.1, III.2 with the noise model)
-        step_thr = step_threshold(sig, k, fl)
-        dy = np.abs(y - yp)
+        # 2. motion test (III.1, III.2 with the noise model), on Python floats: per-variable
+        # numpy scalar arithmetic cost ~1 µs an operation, the same IEEE operations on floats
+        # a tenth of that (math.sqrt and np.sqrt are both correctly rounded)
+        step_thr = step_threshold(sig, k, fl).tolist()
+        dy = np.abs(y - yp).tolist()
+        fresh = self.fresh.tolist()
         for j in range(ell):
             if j in skip:
                 continue
             rest = self.rest[j]
             n = len(rest)
-            rmean = float(np.mean(rest))
-            rest_thr = max(k * sig[j] * np.sqrt(1.0 + 1.0 / n), fl)
+            yj = yl[j]
+            rest_thr = max(k * sl[j] * math.sqrt(1.0 + 1.0 / n), fl)
             step_hit = dy[j] > step_thr[j]
-            rest_hit = abs(y[j] - rmean) > rest_thr
+            if not step_hit and self._surely_at_rest(j, rest, yj, rest_thr):
+                self._rest_append(j, rest, yj)
+                continue
+            rmean = float(np.mean(rest))  # the level a move is measured from: numpy's sum, exactly
+            rest_hit = abs(yj - rmean) > rest_thr
             if not (step_hit or rest_hit):
-                rest.append(float(y[j]))
-                if len(rest) > 2 * REST_KEEP:  # a long rest: its level is known well enough
-                    del rest[:REST_KEEP]
-                    self.rest_b[j] += REST_KEEP
+                self._rest_append(j, rest, yj)
                 continue
             e = t
             if rest_hit and not step_hit and n >= 2:
-                old, new, m = change_point(rest, float(y[j]))
+                old, new, m = change_point(rest, yj)
                 e = int(self.rest_b[j]) + m - 1
                 if e < t:  # dated back: the new level already held for n − m more samples
                     M[e, j] = True
                     dirty.add(e)
-                    sd = sig[j] * np.sqrt(1.0 / m + 1.0 / (n + 1 - m))
+                    sd = sl[j] * math.sqrt(1.0 / m + 1.0 / (n + 1 - m))
                     if abs(new - old) > max(self.persistence_factor * sd, 0.5 * fl):
                         if n - m >= self.persist_steps:
                             self.confirm(records, e, j, new_conf)
                         else:
                             self.pending.append(PendingMove(j, e, old, m, n - m, rest[:m], int(self.rest_b[j])))
-                    self.rest[j] = [float(y[j])]
+                    self.rest[j] = [yj]
                     self.rest_b[j] = t + 1
                     continue
             M[t, j] = True
-            if not self.fresh[j]:
+            if not fresh[j]:
                 self.pending.append(PendingMove(j, t, rmean, n, 0, rest, int(self.rest_b[j])))
-            self.rest[j] = [float(y[j])]
+            self.rest[j] = [yj]
             self.rest_b[j] = t + 1
         self.fresh[:] = False
         # 2b. a group moved when its displacement as a whole is beyond the noise (χ² test
         # with the same false-alarm rate), though no single coordinate is: a hand moving
         # 1 cm diagonally changes each coordinate by 7 mm, below the 8.5 mm threshold.
+        # On floats again: numpy sums fewer than 8 numbers in order from 0, as Python does.
+        mt, ypl = M[t].tolist(), yp.tolist()
         for g, vs in enumerate(groups):
-            if len(vs) < 2 or M[t, vs].any() or np.any(sig[vs] <= 0):
+            if len(vs) < 2 or any(mt[v] for v in vs) or any(sl[v] <= 0 for v in vs):
                 continue
-            z2 = (y[vs] - yp[vs]) ** 2 / (2.0 * sig[vs] ** 2)
-            if z2.sum() > chi2_threshold(self.threshold_factor, len(vs)):
-                M[t, vs[int(np.argmax(z2))]] = True
+            z2 = [(yl[v] - ypl[v]) * (yl[v] - ypl[v]) / (2.0 * (sl[v] * sl[v])) for v in vs]
+            tot = 0.0
+            for z in z2:
+                tot += z
+            if len(vs) >= 8:
+                tot = float(np.sum(z2))  # pairwise from 8 on
+            if tot > chi2_threshold(self.threshold_factor, len(vs)):
+                v = vs[z2.index(max(z2))]  # the first largest, as np.argmax
+                M[t, v] = True
+                mt[v] = True
         if M[t].any():
             records.n_active += 1
         return dirty, new_conf
