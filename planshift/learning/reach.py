@@ -38,7 +38,12 @@ def key(tau: Tau, g: G) -> str:
 
 def bin_label(value: np.ndarray, width: float) -> str:
     """The discretised value of a group's observation (III.27): its nearest grid point, as a label."""
-    idx = np.round(np.asarray(value, float).reshape(-1) / width).astype(int)
+    v = np.asarray(value, float).reshape(-1)
+    if np.isfinite(v).all():
+        # Python's round is numpy's (half to even) and the division the same IEEE one; a
+        # paper learn labels ~6,600 points one at a time, where numpy's per-call cost dominated
+        return ";".join([str(round(x / width)) for x in v.tolist()])
+    idx = np.round(v / width).astype(int)
     return ";".join(str(int(i)) for i in idx)
 
 
@@ -78,6 +83,8 @@ class ReachDatabase:
     cells: dict[str, np.ndarray] = field(default_factory=dict)
     cell_group: dict[str, int] = field(default_factory=dict)
     stops: dict[str, float] = field(default_factory=dict)  # "group:+1" / "group:-1" -> value
+    _buffers: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _last_key: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def add_stops(self, stops) -> None:
         """Record (group, direction, value) stops; several for one group and direction give their median."""
@@ -101,18 +108,35 @@ class ReachDatabase:
     def add(self, tau: Tau, g: G, group: int, y: np.ndarray) -> bool:
         """III.29: store ``y`` in D_τ(g) unless a stored point lies within R_r. Returns whether stored."""
         y = np.asarray(y, float).reshape(-1)
-        if not np.all(np.isfinite(y)):
+        if not np.isfinite(y).all():
             raise InvalidInputError("reach observations must be finite")
-        k = key(tau, g)
+        # the tracker asks for one (τ, g) many steps in a row: reuse its key string
+        last = self._last_key
+        if last is not None and last[0] is tau and last[1] is g:
+            k = last[2]
+        else:
+            k = key(tau, g)
+            self._last_key = (tau, g, k)
         r = self.radius[group]
         pts = self.cells.get(k)
         if pts is None:
             self.cells[k] = y[None, :].copy()
             self.cell_group[k] = group
             return True
-        if np.min(np.linalg.norm(pts - y, axis=1)) <= r:
+        d = pts - y
+        # = np.linalg.norm(d, axis=1), which is exactly this, without its per-call checks
+        if np.sqrt(np.add.reduce(d * d, axis=1)).min() <= r:
             return False
-        self.cells[k] = np.vstack([pts, y])
+        # D_τ(g) grows in a buffer of doubling capacity (np.vstack copied it on every store);
+        # the cell is the buffer's first rows, so readers see the same (n, d) array
+        n = len(pts)
+        buf = self._buffers.get(k)
+        if buf is None or pts.base is not buf or len(buf) == n or buf.shape[1] != y.size:
+            buf = np.empty((max(8, 2 * (n + 1)), y.size))
+            buf[:n] = pts
+            self._buffers[k] = buf
+        buf[n] = y
+        self.cells[k] = buf[: n + 1]
         return True
 
     def points(self, tau: Tau, g: G) -> np.ndarray:
