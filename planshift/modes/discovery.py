@@ -55,7 +55,7 @@ def _as_vector(v, name: str, size: int | None = None) -> np.ndarray:
         raise InvalidInputError(f"{name} must be a vector of numbers") from None
     if size is not None and arr.shape != (size,):
         raise InvalidInputError(f"{name} must have {size} entries, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise InvalidInputError(f"{name} must be finite (no NaN or infinity)")
     return arr
 
@@ -263,7 +263,7 @@ class ModeDiscovery:
             return None
         t = self._step(y, th, call)
         # the label of this step may have been changed by a retro-dated move: keep step_modes in sync
-        lab = int(R.lab.v[t])
+        lab = int(R.lab.a[t])
         R.step_modes.append(lab)
         return None if lab < 0 else lab
 

@@ -81,13 +81,28 @@ class ModeLabels:
 
     def key_of(self, t: int) -> int:
         """The moving groups of record t (closed by :meth:`close_keys`)."""
-        var_group = self.structure.var_group
-        mrow = self.records.M.a[t]
-        gs = var_group[mrow & (var_group >= 0)]
+        # one record, every step: plain ints (the numpy version was ~0.13 ms a call), the
+        # same passes as close_keys makes over one row
+        S = self.structure
+        vg = S.var_group.tolist()
         key = 0
-        for g in np.unique(gs):
-            key |= 1 << int(g)
-        return self.close_keys(np.array([key], dtype=np.int64), np.array([t]))[0]
+        for j, moved in enumerate(self.records.M.a[t].tolist()):
+            if moved and vg[j] >= 0:
+                key |= 1 << vg[j]
+        row = None
+        for _ in range(len(S.groups)):
+            grew = False
+            for g, p in enumerate(S.pusher):
+                if p < 0 or not (key >> g) & 1 or (key >> p) & 1:
+                    continue
+                if row is None:
+                    row = np.array([t])
+                if S.support(S.groups[p], row)[0]:
+                    key |= 1 << int(p)
+                    grew = True
+            if not grew:
+                break
+        return key
 
     def close_keys(self, keys: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Add a moving group's pusher when it shows some motion (the lenient test).
