@@ -190,6 +190,12 @@ class KinematicMap:
         J = np.einsum("knp,pd->kdn", d, self.W_)
         return J[0] if single else J
 
+    def _value_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``predict(theta)`` and ``jacobian(theta)`` for one checked (n,) θ, bit for bit, from
+        one feature evaluation (the Gauss–Newton steps of :meth:`inverse_step` want both)."""
+        phi, d = self._features(theta[None, :], deriv=True)
+        return (phi @ self.W_)[0], np.einsum("knp,pd->kdn", d, self.W_)[0]
+
     def inverse_step(self, theta, dy, *, iterations: int | None = None, null_space=None,
                      max_step: float | None = None, bounds=None) -> np.ndarray:
         """Joint step Δθ that moves y(Y1) by ``dy`` from ``theta`` (the inverse of III-A).
@@ -244,10 +250,11 @@ class KinematicMap:
         for _ in range(self.n_joints_ + 1):
             for _ in range(max(it, 1)):
                 cur = theta + dth
-                e = target - self.predict(cur)
+                f, J = self._value_and_jacobian(cur)  # one feature evaluation for both
+                e = target - f
                 if not free.any():
                     break
-                dth[free] += damped_pinv_solve(self.jacobian(cur)[:, free], e, self.damping)
+                dth[free] += damped_pinv_solve(J[:, free], e, self.damping)
             if null_space is not None:
                 z = finite_vector(null_space, self.n_joints_, "null_space")
                 J = self.jacobian(theta + dth)[:, free]
@@ -329,18 +336,22 @@ def _trig_features(theta: np.ndarray, deriv: bool):
     # time, where np.stack's argument handling was a fifth of the hand-reach solve
     base = np.empty((N, n, 3))                             # (N, n, 3): [1, cos, sin]
     base[..., 0], base[..., 1], base[..., 2] = 1.0, c, s
-    dbase = np.empty((N, n, 3))                            # d/dθ_k of base[:, k]
-    dbase[..., 0], dbase[..., 1], dbase[..., 2] = 0.0, -s, c
-    phi = np.ones((N, 1))
-    for k in range(n):
-        phi = (phi[:, :, None] * base[:, k, None, :]).reshape(N, -1)
     if not deriv:
-        return phi, None
-    d = np.empty((N, n, 3**n))
-    for j in range(n):
-        f = np.ones((N, 1))
+        phi = np.ones((N, 1))
         for k in range(n):
-            b = dbase[:, k] if k == j else base[:, k]
-            f = (f[:, :, None] * b[:, None, :]).reshape(N, -1)
-        d[:, j] = f
-    return phi, d
+            phi = (phi[:, :, None] * base[:, k, None, :]).reshape(N, -1)
+        return phi, None
+    # Φ and its n derivatives together: factor row j uses d/dθ_k of base[:, k] where k == j
+    # and row n is Φ itself.  Each entry is still the product 1·b_0·b_1·…·b_{n−1} taken in
+    # that order, so the values are those of n + 1 separate products, bit for bit — in n
+    # numpy passes instead of n·(n + 1) (exploration's inverse steps call this per iteration).
+    fac = np.empty((N, n + 1, n, 3))
+    fac[:] = base[:, None]
+    idx = np.arange(n)
+    fac[:, idx, idx, 0] = 0.0
+    fac[:, idx, idx, 1] = -s
+    fac[:, idx, idx, 2] = c
+    f = np.ones((N, n + 1, 1))
+    for k in range(n):
+        f = (f[:, :, :, None] * fac[:, :, k, None, :]).reshape(N, n + 1, -1)
+    return f[:, n].copy(), f[:, :n].copy()
