@@ -145,6 +145,22 @@ def levene_median_pvalue(samples: list[np.ndarray]) -> float:
         return float(fdtrc(k - 1, n - k, num / den))
 
 
+def rest_mean(rest: list[float]) -> float:
+    """``float(np.mean(rest))``, bit for bit, cheaper on short stretches.
+
+    numpy adds fewer than 8 numbers one after the other from 0 (its pairwise summation
+    unrolls by 8 above that), which is what the loop below does; longer stretches go to
+    numpy's own sum.  (tests/test_learn_speed_exact.py checks both against np.mean.)
+    """
+    n = len(rest)
+    if 0 < n < 8:
+        tot = 0.0
+        for v in rest:
+            tot += v
+        return tot / n
+    return float(np.add.reduce(np.array(rest, dtype=float))) / n
+
+
 def change_point(rest: list[float], current: float) -> tuple[float, float, int]:
     """Best single level change in [rest..., current]; returns (old mean, new mean, m).
 
@@ -348,7 +364,7 @@ class MotionTest:
             if not step_hit and self._surely_at_rest(j, rest, yj, rest_thr):
                 self._rest_append(j, rest, yj)
                 continue
-            rmean = float(np.mean(rest))  # the level a move is measured from: numpy's sum, exactly
+            rmean = rest_mean(rest)  # the level a move is measured from: np.mean's, exactly
             rest_hit = abs(yj - rmean) > rest_thr
             if not (step_hit or rest_hit):
                 self._rest_append(j, rest, yj)
