@@ -107,7 +107,17 @@ class Explorer:
             return None
         signs = np.sign(b.contact_dv[:, 0])
         u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
-        straight = np.array([abs(float(ui @ -b.push_normal(gmap, dv))) for ui, dv in zip(u, b.contact_dv)])
+        # the normal depends on dv only through its sign pattern (Boundary.push_normal): one
+        # call per pattern, not per contact; each dot product as before
+        inward: dict[bytes, np.ndarray] = {}
+        straight = []
+        for ui, dv, sg in zip(u, b.contact_dv, np.sign(b.contact_dv)):
+            kk = sg.tobytes()
+            n_in = inward.get(kk)
+            if n_in is None:
+                n_in = inward[kk] = -b.push_normal(gmap, dv)
+            straight.append(abs(float(ui @ n_in)))
+        straight = np.array(straight)
         # Coverage by design: step 3 alternates the push direction from episode to episode
         # (both faces, so the reach region extends both ways; a face never pushed is tried
         # where the object's extent puts it) and flips it when a push
