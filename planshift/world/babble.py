@@ -209,6 +209,8 @@ def babble(scene: "Scene | dict | str", steps: int = 3000, seed: int = 0, *,
     episode = np.empty(steps, dtype=np.int64); moved = np.zeros((steps, ell), dtype=bool)
     postures = np.array(scene.arm.initial_postures, float)
     ep, prev_true, du = -1, None, np.zeros(n)
+    perm, m = _perm(scene), scene.max_joint_step
+    innov = np.sqrt(1 - cfg.rho**2) * sigma  # the AR(1) innovation's scale, as before
     for t in range(steps):
         if t % scene.episode_length == 0:
             ep += 1
@@ -217,12 +219,12 @@ def babble(scene: "Scene | dict | str", steps: int = 3000, seed: int = 0, *,
             prev_true, du = None, np.zeros(n)
         theta[t], y[t], episode[t] = obs.theta, obs.y, ep
         if prev_true is not None:
-            moved[t] = np.abs(obs.y_true - prev_true)[_perm(scene)] > _MOVE_EPS
+            moved[t] = np.abs(obs.y_true - prev_true)[perm] > _MOVE_EPS
         prev_true = obs.y_true
         if (t + 1) % scene.episode_length == 0 or t == steps - 1:
             continue  # the next step is a reset: no action is applied
-        du = cfg.rho * du + np.sqrt(1 - cfg.rho**2) * sigma * rng.standard_normal(n)
-        du = np.clip(du, -scene.max_joint_step, scene.max_joint_step)
+        du = cfg.rho * du + innov * rng.standard_normal(n)
+        du = np.minimum(np.maximum(du, -m), m)  # = np.clip(du, -m, m) on finite values
         u[t] = du
         obs = world.step(du)
     return Log(theta=theta, y=y, u=u, episode=episode, calibration_y=calib, moved=moved,

@@ -204,13 +204,16 @@ class World:
         dtheta = finite_vector(dtheta, self.n_joints, "dtheta")
         m = self.scene.max_joint_step
         theta = self._arm.getPositions()
-        target = np.clip(theta + np.clip(dtheta, -m, m), self._lo, self._hi)
+        # np.clip's values by its two ufuncs (finite inputs), without its per-call wrapper
+        target = np.minimum(np.maximum(theta + np.minimum(np.maximum(dtheta, -m), m), self._lo), self._hi)
         ph = self.scene.physics
         vel = (target - theta) / (ph.substeps * ph.dt)
+        arm, world = self._arm, self._world
         for _ in range(ph.substeps):
-            self._arm.setCommands(vel)
-            self._world.step()
-        for sk in [self._arm, *self._objects]:
+            arm.setCommands(vel)
+            world.step()
+        arm.resetVelocities()
+        for sk in self._objects:
             sk.resetVelocities()
         self._t += 1
         return self._observe()
@@ -226,7 +229,8 @@ class World:
         return np.asarray(self._arm.getPositions(), float)
 
     def _observe(self) -> Observation:
-        y_true = np.concatenate([self.hand_position(), self.object_positions()])
+        y_true = np.array([*self._hand.getWorldTransform().translation()[:2],
+                           *(sk.getPositions()[0] for sk in self._objects)], float)
         y = y_true[self._perm]
         sigma = self.scene.observation.noise_sigma
         if sigma > 0:
