@@ -178,3 +178,25 @@ def test_value_and_jacobian_is_predict_and_jacobian():
     for t in rng.uniform(-2, 2, (30, 3)):
         f, J = km._value_and_jacobian(t)
         assert f.tobytes() == km.predict(t).tobytes() and J.tobytes() == km.jacobian(t).tobytes()
+
+
+def test_key_of_equals_close_keys_on_one_record():
+    """A noisy babble (σ = 3 mm) has records where an object moved and its pusher's step was
+    under the strict test: the lenient closing must add the pusher as close_keys does."""
+    import planshift
+    from planshift.modes.discovery import ModeDiscovery
+
+    sc = planshift.load_scene("paper").model_dump()
+    sc["observation"]["noise_sigma"] = 0.003
+    md = ModeDiscovery().fit(planshift.babble(sc, steps=3000, seed=1))
+    L, S, R = md._labels, md._structure, md._records
+    closed = 0
+    for t in range(R.n):
+        vg = S.var_group
+        key = 0
+        for g in np.unique(vg[R.M.a[t] & (vg >= 0)]):
+            key |= 1 << int(g)
+        old = int(L.close_keys(np.array([key], dtype=np.int64), np.array([t]))[0])
+        closed += old != key
+        assert L.key_of(t) == old, t
+    assert closed > 0
