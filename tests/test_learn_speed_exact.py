@@ -200,3 +200,21 @@ def test_key_of_equals_close_keys_on_one_record():
         closed += old != key
         assert L.key_of(t) == old, t
     assert closed > 0
+
+
+def test_step_records_new_rows_hold_the_fill_across_growth():
+    rec = StepRecords(3)
+    rec.start_episode(np.zeros(3), None)
+    for t in range(300):  # through four doublings of the 64-row buffers
+        r = rec.append(np.full(3, float(t)), None, t)
+        assert r == t
+        if t % 7 == 0:
+            rec.M.a[t, 1] = True
+            rec.key.a[t] = 5
+    arrays = rec.to_arrays()
+    for k in ("Y", "Yp", "M", "C", "ep", "step", "key", "lab"):
+        assert len(arrays[k]) == 300, k
+    marked = np.arange(300) % 7 == 0
+    assert np.array_equal(arrays["M"][:, 1], marked) and not arrays["M"][:, [0, 2]].any()
+    assert not arrays["C"].any() and np.array_equal(arrays["key"], np.where(marked, 5, 0))
+    assert (arrays["lab"] == -1).all()

@@ -174,10 +174,13 @@ class StepRecords:
             self.THp.append(np.nan if self.prev_th is None else self.prev_th)
         self.ep.append(self.episode)
         self.step.append(call)
-        self.M.append(False)
-        self.C.append(False)
-        self.key.append(0)
-        self.lab.append(-1)
+        # M, C, key and lab start as their buffers' fill (False, False, 0, −1): a new row
+        # only needs counting, unless a buffer must grow (one call a step, 4 appends saved)
+        for b in (self.M, self.C, self.key, self.lab):
+            if b.n == len(b.a):
+                b.append(b.fill)
+            else:
+                b.n += 1
         self.prev_y, self.prev_th = y, theta
         return t
 
