@@ -14,8 +14,8 @@ from planshift.errors import InvalidInputError
 from planshift.boundary.svm.kernel import gaussian_kernel, kernel_expansion
 from planshift.boundary.svm.nystrom import NystroemMap, l2svm_path
 from planshift.boundary.svm.qp import LSVMSolution, solve_lsvm_dual
-from planshift.boundary.svm.working_set import (NEAR_FRACTION, WorkingSet, refine_working_set,
-                                  select_working_set)
+from planshift.boundary.svm.working_set import (NEAR_FRACTION, WorkingSet, compress_candidates,
+                                                refine_working_set, select_working_set)
 
 # A dual variable this small relative to the largest is OSQP round-off, not a
 # support vector; dropping it changes F by < m * 1e-10 * max(w) * (1 + b^2).
@@ -41,8 +41,11 @@ NU_LADDER = 3  # decades of nu the stand-in climbs before the first nu of a fit
 # (600 support vectors) and 75 on its support alone.  Points the tight set leaves
 # out are checked by the certificate on all n points as before, and violators
 # join the next round; B_01 at 4x: 14.1 -> 5.2 s, the same certified F (1e-9).
-# When the candidates do not fit, the set keeps SLACK and the anchors.
 TIGHT_SLACK = 0.02
+# When the tight candidates do not fit, they are merged into weighted cells of
+# side <= sigma / 4 (working_set.compress_candidates, ours, issue 13) instead of
+# subsampled with SLACK and anchors: every candidate keeps its loss weight.
+COMPRESS = True
 # Iteration cap of a refinement round (typical: 50-2500; see fit_dual_path).
 LENIENT_MAX_ITER = 5000
 # Round 0 only ranks points for round 1: it may stop at a looser KKT residual.
@@ -339,11 +342,17 @@ class _Rounds:
 
 
 def _next_set(cfg: _Rounds, margin: np.ndarray, budget: int, slack: float) -> WorkingSet:
-    """The next working set: the tight one (see TIGHT_SLACK) if it holds every candidate."""
+    """The next working set: the tight one (see TIGHT_SLACK) if it holds every candidate,
+    else its candidates in cells (see COMPRESS), else a subsample with anchors."""
     tight = refine_working_set(margin, cfg.d, budget, cfg.key, min(TIGHT_SLACK, slack), 0.0,
                                cfg.near_fraction)
     if tight.exact:
         return tight
+    if COMPRESS:
+        cells = compress_candidates(cfg.S, cfg.d, cfg.c, margin, budget, cfg.sigma, cfg.key,
+                                    min(TIGHT_SLACK, slack))
+        if cells is not None:
+            return cells
     return refine_working_set(margin, cfg.d, budget, cfg.key, slack, ANCHOR_FRACTION, cfg.near_fraction)
 
 

@@ -284,3 +284,80 @@ def refine_working_set(margin: np.ndarray, d: np.ndarray, max_points: int,
     order = np.argsort(index)
     return WorkingSet(index[order], np.concatenate(mult)[order], bool(exact),
                       np.concatenate(anchor)[order])
+
+
+# Cell sizes tried by compress_candidates, in kernel widths: the finest that fits
+# the budget is used.  A point moved by at most half a cell's diagonal changes
+# every kernel value K = exp(-r^2/sigma^2) by at most 0.86 h sqrt(p) / 2 (its
+# steepest slope is sqrt(2) e^(-1/2) / sigma), so up to sigma / 4 a cell stays a
+# small part of the kernel's width; coarser than that the old subsample is used.
+COMPRESS_CELLS = tuple(2.0 ** (-k / 4.0) / 4.0 for k in range(24, -1, -1))
+
+
+def compress_candidates(S: np.ndarray, d: np.ndarray, c: np.ndarray, margin: np.ndarray,
+                        max_points: int, sigma: float, key: np.ndarray,
+                        slack: float) -> WorkingSet | None:
+    """Candidates merged into weighted cell points when they do not fit the budget (ours, issue 13).
+
+    The candidates (margin < 1 + ``slack``) of each mode are binned into a grid
+    of cubes of side h sigma, for the smallest h of :data:`COMPRESS_CELLS` whose
+    cells fit into ``max_points``; each cell is kept as its member nearest the
+    members' mean (smallest ``key`` on ties), with the members' total loss
+    weight: multiplicity sum(c) / c_rep, so that in the squared-hinge loss of
+    III.9 the cell counts as all of its points (exactly so for duplicates).
+    Unlike :func:`refine_working_set`'s subsample, every candidate is
+    represented, so no anchors are needed (they also slowed ADMM 5x on the 4x
+    paper learn's capped dual).  The set is not ``exact``: the certificate on
+    all n points still decides, and the fit reports its violators.
+
+    Parameters
+    ----------
+    S : (n, p) scaled features
+    d : (n,) labels
+    c : (n,) positive loss weights
+    margin : (n,) array of d_k F(a_k)
+    max_points : int
+    sigma : float
+    key : (n,) uniform random numbers (tie-break, as in :func:`refine_working_set`)
+    slack : float
+
+    Returns
+    -------
+    WorkingSet, or None when even cells of sigma / 4 do not fit.
+
+    Examples
+    --------
+    >>> S = np.array([[0.0], [0.001], [0.002], [5.0]]); d = np.array([1.0, 1.0, 1.0, -1.0])
+    >>> ws = compress_candidates(S, d, np.ones(4), np.zeros(4), 2, 1.0, np.arange(4.0), 0.0)
+    >>> ws.index.tolist(), ws.multiplicity.tolist()
+    ([1, 3], [3.0, 1.0])
+    """
+    cand = margin < 1.0 + slack
+    for cls in (1.0, -1.0):  # both modes represented (as in refine_working_set)
+        members = np.flatnonzero(d == cls)
+        if not np.any(cand[members]):
+            cand[members[np.argmin(margin[members])]] = True
+    idx = np.flatnonzero(cand)
+    for h in COMPRESS_CELLS:
+        cell = np.floor(S[idx] / (h * sigma)).astype(np.int64)
+        labelled = np.column_stack([(d[idx] > 0).astype(np.int64), cell])
+        _, inv, counts = np.unique(labelled, axis=0, return_inverse=True, return_counts=True)
+        if len(counts) <= max_points:
+            break
+    else:
+        return None
+    inv = inv.ravel()
+    ncell = len(counts)
+    mean = np.zeros((ncell, S.shape[1]))
+    np.add.at(mean, inv, S[idx])
+    mean /= counts[:, None]
+    dist = np.sum((S[idx] - mean[inv]) ** 2, axis=1)
+    # the member nearest its cell's mean: sort by (cell, distance, key), first of each cell
+    order = np.lexsort((key[idx], dist, inv))
+    first = order[np.r_[True, inv[order][1:] != inv[order][:-1]]]
+    weight = np.zeros(ncell)
+    np.add.at(weight, inv, c[idx])
+    rep = idx[first]
+    mult = weight[inv[first]] / c[rep]
+    o = np.argsort(rep)
+    return WorkingSet(rep[o], mult[o], False, np.zeros(len(rep), bool))
