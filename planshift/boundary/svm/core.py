@@ -44,7 +44,10 @@ NU_LADDER = 3  # decades of nu the stand-in climbs before the first nu of a fit
 TIGHT_SLACK = 0.02
 # When the tight candidates do not fit, they are merged into weighted cells of
 # side <= sigma / 4 (working_set.compress_candidates, ours, issue 13) instead of
-# subsampled with SLACK and anchors: every candidate keeps its loss weight.
+# subsampled with SLACK and anchors: every candidate keeps its loss weight.  4x
+# paper learn, B_01's capped refit (12,755 points, sigma 1.4, nu 1000, 1,394 support
+# vectors in the exact QP): 10.3 -> 6.1 s, and against the exact QP's F 18 sign
+# flips instead of 55, max |dF| 1.65 instead of 8.0 (bench/README.md, issue13k).
 COMPRESS = True
 # Iteration cap of a refinement round (typical: 50-2500; see fit_dual_path).
 LENIENT_MAX_ITER = 5000
@@ -210,8 +213,12 @@ def fit_dual_path(S: np.ndarray, d: np.ndarray, c: np.ndarray, sigma: float,
       (:func:`planshift.boundary.svm.working_set.refine_working_set`), warm-started.  The
       rounds stop early once the answer is certified optimal for the full QP,
       and run on (up to ``extra_rounds`` more) while every candidate fits but
-      left-out points still violate their margin.  A refinement round whose
-      ADMM stalls is retried on half the budget.
+      left-out points still violate their margin.  When the candidates do not
+      fit, they are merged into weighted cells
+      (:func:`planshift.boundary.svm.working_set.compress_candidates`; see
+      ``COMPRESS``), and only if even cells of sigma / 4 do not fit are they
+      subsampled with anchors.  A refinement round whose ADMM stalls is retried
+      on half the budget.
 
     Round 0 is shared across the nu values (same points, same kernel), and
     successive nu are warm-started from the previous one (w grows roughly in

@@ -25,7 +25,11 @@ data.  With more than ``max_points`` points the fit therefore runs in rounds
   with weight 1 if they fit, which makes the QP the full one restricted to the
   points that can carry weight; if not, those nearest the zero set of F
   exactly and a weighted sample of the others -- and a few weighted anchors
-  guard the rest.
+  guard the rest.  During the fit's rounds
+  (:func:`planshift.boundary.svm.core.fit_dual_path`) candidates that do not
+  fit are first merged into weighted cells of same-mode points
+  (:func:`compress_candidates`, cells of at most sigma / 4): every candidate then
+  keeps its loss weight, and the subsample is the last resort.
 
 When the last round kept every candidate, no anchor is active and no left-out
 point violates its margin, the answer is *certified* to be the optimum of the
