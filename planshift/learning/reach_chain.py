@@ -70,7 +70,8 @@ class HandReach:
             lo, hi = np.minimum(lo, lim[:, 0]), np.maximum(hi, lim[:, 1])
         n = len(lo)
         per = max(2, int(round(_GRID_POINTS ** (1.0 / n))))
-        if per ** n <= 1.5 * _GRID_POINTS:  # a grid (deterministic, covers the corners)
+        grid = per ** n <= 1.5 * _GRID_POINTS
+        if grid:  # a grid (deterministic, covers the corners)
             axes = [np.linspace(a, b, per) for a, b in zip(lo, hi)]
             theta = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
         else:
@@ -79,18 +80,40 @@ class HandReach:
         self.points = kin.predict(theta)
         self.tree = cKDTree(self.points)
         self.lo, self.hi = lo, hi
+        #: how far the map's image of the range may lie from the sample's image (see :meth:`proven_outside`)
+        self.sample_gap = _sample_gap(kin, theta, (hi - lo) / (per - 1)) if grid else math.inf
+        self._gap_w = kin.W_  # a map refitted in place proves nothing outside (as the scalar path)
         self._w2 = None
         if getattr(kin, "basis_", None) == "trig" and n == 2 and kin.W_.shape == (9, 2):
             # the map's weights as Python floats for the scalar path; kept with the array they
             # came from, so a map refitted in place falls back to the batch path
             self._w2 = (kin.W_, tuple(float(v) for v in kin.W_[:, 0]), tuple(float(v) for v in kin.W_[:, 1]))
 
-    def solve_many(self, points, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    def proven_outside(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """(outside (N,) bool, nearest sample (N,) indices) for hand points (N, 2): ``outside`` where
+        the point is certainly farther than HAND_TOL from the map's image of the whole range, so
+        :meth:`solve_many` would find a residual > HAND_TOL (it never gets below the true distance).
+
+        Every θ of the range has a sample within half a grid step per joint, whose image is within
+        ``sample_gap`` of f(θ); so the true distance is at least the distance to the nearest sample
+        image less ``sample_gap``.  No Gauss–Newton: a reach *decision* on a far point costs one
+        KD query, where solving it costs its restarts.  The indices are :meth:`solve_many`'s
+        ``nearest`` (the same query).
+        """
+        P = np.atleast_2d(np.asarray(points, float))
+        d, near = self.tree.query(P, k=1)
+        if self._gap_w is not self.kin.W_:
+            return np.zeros(len(P), bool), near
+        return d - self.sample_gap > HAND_TOL, near
+
+    def solve_many(self, points, iterations: int = 10, nearest=None) -> tuple[np.ndarray, np.ndarray]:
         """(θ (N, n), residual (N,)) for hand points (N, 2): projected damped Gauss–Newton
         on the learned map, started from the nearest sample of the joint range, and for
-        the points left outside from the next nearest ones (a bound can stall one start)."""
+        the points left outside from the next nearest ones (a bound can stall one start).
+        ``nearest``: the nearest samples' indices when the caller has queried them already
+        (:meth:`proven_outside`)."""
         P = np.atleast_2d(np.asarray(points, float))
-        _, first = self.tree.query(P, k=1)
+        first = self.tree.query(P, k=1)[1] if nearest is None else np.asarray(nearest)
         th, r, moving = self._gauss_newton(P, first, iterations)
         idx = None
         for k in range(1, 4):
@@ -168,6 +191,36 @@ class HandReach:
     def path_residual(self, a, b, spacing: float = 0.03) -> float:
         """The largest residual along the segment a → b."""
         return float(np.max(self.solve_many(self.path_points(a, b, spacing))[1]))
+
+
+def _sample_gap(kin, theta: np.ndarray, step: np.ndarray) -> float:
+    """A bound on max over θ in the range of min over samples g of |f(θ) − f(θ_g)| for a grid
+    sample ``theta`` of spacing ``step`` under the trigonometric basis (inf for any other basis).
+
+    θ has a grid point θ_g within δ = |step / 2|; by Taylor with the integral remainder,
+    |f(θ) − f(θ_g)| ≤ ‖J(θ_g)‖₂ δ + M δ² / 2, where M bounds |d²/dt² f(θ_g + t u)| for unit u.
+    A feature ∏_k b_k(θ_k) (b_k ∈ {1, cos, sin}) with s non-constant factors has Hessian entries of
+    magnitude ≤ 1 on those s joints only, so |uᵀHu| ≤ (Σ|u_k|)² ≤ s and M ≤ Σ_p ‖W_p‖₂ s_p.
+    ‖J‖₂ is taken at every sample (exact there).  A relative 1e-9 covers the rounding.
+    """
+    if getattr(kin, "basis_", None) != "trig":
+        return math.inf
+    n = theta.shape[1]
+    W = np.asarray(kin.W_, float)
+    s = np.array([sum(1 for k in range(n) if (p // 3 ** k) % 3) for p in range(W.shape[0])])
+    M = float(np.sum(np.linalg.norm(W, axis=1) * s))
+    jmax = 0.0
+    for i in range(0, len(theta), 4096):  # in chunks: the basis derivatives of 4 joints are 81 per joint
+        _, d = kin._features(theta[i:i + 4096], deriv=True)
+        J = np.einsum("knp,pd->kdn", d, W)
+        if J.shape[1] == 2:  # ‖J‖₂² is the larger eigenvalue of the 2×2 JJᵀ, in closed form
+            a, b, c = (np.einsum("kn,kn->k", J[:, i], J[:, j]) for i, j in ((0, 0), (0, 1), (1, 1)))
+            top = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
+            jmax = max(jmax, float(np.sqrt(np.max(top))))
+        else:
+            jmax = max(jmax, float(np.max(np.linalg.norm(J, ord=2, axis=(1, 2)))))
+    delta = float(np.linalg.norm(step / 2))
+    return (jmax * delta + M * delta * delta / 2) * (1 + 1e-9) + 1e-12
 
 
 def _eval_2j(wx, wy, t0: float, t1: float):

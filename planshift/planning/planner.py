@@ -34,6 +34,7 @@ from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
 from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
+from planshift.planning.projection import _project, _projected  # noqa: F401 (tests import _project here)
 from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_contacts, _follow_past_data,
                                              _moved, _past_data, _pusher_ends, _rail_of)
 from planshift.validation import finite_vector
@@ -420,12 +421,15 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         if pushed_total is not None and b.pusher == 0:
             # the middle candidate usually passes: its projection is solved for the hand's reach in
             # the same call as its push (each point on its own, so no residual changes), which saves
-            # the reach solve of _out_of_reach below
-            first = _projected(model, b, qs[0], y_pushed, n_out)
-            p0, info_reach, r_first = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total),
-                                                  also=first if isinstance(first, np.ndarray) else None)
-            if r_first is None:
-                first = None  # the middle's push did not pass: the one chosen is projected below
+            # the reach solve of _out_of_reach below; it is made only once that push may pass
+            made = []
+
+            def middle():
+                made.append(_projected(model, b, qs[0], y_pushed, n_out))
+                return made[0] if isinstance(made[0], np.ndarray) else None
+            p0, info_reach, r_first = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total), also=middle)
+            # (if the middle's push did not pass, the one chosen is projected below)
+            first = made[0] if r_first is not None else None
     else:
         p0, info_reach, first = np.array([median(c) for c in cand.T]), 0.0, None
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
@@ -493,103 +497,43 @@ def _out_of_reach(model, p, p0) -> bool:
     return bool(r[0] > HAND_TOL >= r[1])
 
 
-def _projected(model, b, p0, y_pushed, n):
-    """:func:`_project`, with its SolverError returned rather than raised (the caller decides later)."""
-    try:
-        return _project(model, b, p0, y_pushed, n)
-    except SolverError as exc:
-        return exc
-
-
 def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray, float, np.ndarray | None]:
     """(candidate, residual, residuals of ``also``): the first of ``qs`` (the face's middle first)
     whose whole push, the segment q → q + shift, the hand can follow (largest residual ≤ HAND_TOL);
-    if none can, the one whose push ends nearest the reach, with that distance (DESIGN 10).
-    ``also``: points solved in the same call as the middle candidate's push; their residuals are
-    returned when that push passes, else None.
+    if none can, the one whose push ends nearest the reach, with that distance (DESIGN 10).  ``also``:
+    points solved with the middle candidate's push (or a function making them, called only if that push
+    is not proven out of reach; None: no points); their residuals are returned if it passes, else None.
 
-    The middle candidate's path is solved first, on its own: it usually passes, and then no other
-    candidate's end or path is solved at all — the out-of-reach ones cost the most (their
-    Gauss–Newton restarts).  Every point is solved on its own (:meth:`HandReach.solve_many`), so which
-    points share a call changes no residual, and the answer is the full search's.
+    The middle candidate's path is solved first: it usually passes, and then nothing else is.  Out-of-reach
+    points cost the most (Gauss–Newton restarts), and where only the decision is used a point the reach
+    sample proves out (:meth:`HandReach.proven_outside`, a KD query) is not solved: a path holding one
+    fails unsolved, an end proven out is no candidate (solved only for the nearest miss).  Each point is
+    solved on its own (:meth:`HandReach.solve_many`), so the answer is the full search's.
     """
     path = hr.path_points(qs[0], qs[0] + shift, spacing=0.05)
-    r = hr.solve_many(path if also is None else np.vstack([path, np.atleast_2d(also)]))[1]
-    first = r[:len(path)]
-    if float(np.max(first)) <= HAND_TOL:
-        return qs[0], float(np.max(first)), None if also is None else r[len(path):]
-    ends = hr.solve_many(np.array([q + shift for q in qs]))[1]  # the paths' ends first: cheap
-    best = (qs[int(np.argmin(ends))], float(np.min(ends)))
+    out, near = hr.proven_outside(path)
+    if not np.any(out):
+        also = also() if callable(also) else also
+        if also is not None:
+            also = np.atleast_2d(also)
+            path, near = np.vstack([path, also]), np.concatenate([near, hr.proven_outside(also)[1]])
+        r = hr.solve_many(path, nearest=near)[1]
+        first = r[:len(r) - (0 if also is None else len(also))]
+        if float(np.max(first)) <= HAND_TOL:
+            return qs[0], float(np.max(first)), None if also is None else r[len(first):]
+    end_pts, ends = np.array([q + shift for q in qs]), np.full(len(qs), np.inf)
+    out, near = hr.proven_outside(end_pts)
+    if not np.all(out):  # the paths' ends first: cheap, and the likeliest points of a path to fail
+        ends[~out] = hr.solve_many(end_pts[~out], nearest=near[~out])[1]
     # the whole paths of the other candidates whose end is reachable, in one batch, taken in order
     ok = [k for k in range(1, len(qs)) if ends[k] <= HAND_TOL]
     paths = [hr.path_points(qs[k], qs[k] + shift, spacing=0.05) for k in ok]
-    res = hr.solve_many(np.vstack(paths))[1] if paths else np.empty(0)
-    cuts = np.cumsum([0] + [len(pp) for pp in paths])
+    res, cuts = hr.solve_many(np.vstack(paths))[1] if paths else None, np.cumsum([0] + [len(pp) for pp in paths])
     for j, k in enumerate(ok):
         miss = float(np.max(res[cuts[j]:cuts[j + 1]]))
         if miss <= HAND_TOL:
             return qs[k], miss, None
-    return best[0], best[1], None
-
-
-#: how far along the push normal the via point may move from the contact it starts at
-PROJECT_REACH = 0.1
-#: points per scan: 41 over ±PROJECT_REACH is a 5 mm grid, the same again inside a bracket 0.125 mm
-_SCAN_POINTS = 41
-_SCAN_GRID = np.linspace(-PROJECT_REACH, PROJECT_REACH, _SCAN_POINTS)  # the first scan's (read-only)
-_SCAN_GRID.setflags(write=False)
-
-
-def _project(model, b, p0, y_pushed, n):
-    """The point p0 + t·n on F([p; y_pushed]) = 0 nearest p0: min t² s.t. F = 0, |t| ≤ PROJECT_REACH.
-
-    Along the push normal only: where to touch across the face comes from the observed
-    contacts; F says how close to the face the contact begins.  The problem is 1-D, so its
-    solution is the root of t ↦ F(p0 + t·n) nearest t = 0 — found by bracketing rather than
-    by an NLP from t = 0, which may stop at a farther root: F is scanned on a 5 mm grid (one
-    vectorised evaluation of the SVM), the sign change nearest 0 is scanned again on a
-    0.125 mm grid, and the root is the secant of that bracket (off by ~h²·F''/F' < 1e-7 for
-    a kernel width of centimetres).  Two SVM evaluations: ~0.3 ms instead of an IPOPT solve,
-    and no solver to build on a model's first plan.
-
-    Raises
-    ------
-    SolverError : F has no zero within PROJECT_REACH of p0 along n (status ``"no_root"``).
-    """
-    p0, n = np.asarray(p0, float), np.asarray(n, float)
-    rest = np.asarray(y_pushed, float).reshape(-1)
-
-    def F(t):
-        X = np.empty((len(t), len(p0) + len(rest)))
-        X[:, :len(p0)] = p0[None, :] + t[:, None] * n[None, :]
-        X[:, len(p0):] = rest
-        return b.F_rows(X)
-
-    ts = _SCAN_GRID
-    for scan in range(2):
-        if scan == 0:
-            # the middle of the grid first: a bracket there is nearer 0 than any outside it, so it
-            # is the whole scan's answer, bit for bit (the same grid points), at a fifth of the kernel
-            # evaluations — the contact a via point starts from is usually close to F = 0
-            mid = slice(_SCAN_POINTS // 2 - _SCAN_POINTS // 10, _SCAN_POINTS // 2 + _SCAN_POINTS // 10 + 1)
-            f_mid = F(ts[mid])
-            if np.any(np.sign(f_mid[:-1]) * np.sign(f_mid[1:]) <= 0):
-                ts, f = ts[mid], f_mid
-            else:  # the rest of the grid only: each row's F does not depend on the rows beside it
-                f = np.empty(_SCAN_POINTS)
-                f[mid] = f_mid
-                outer = F(np.concatenate([ts[: mid.start], ts[mid.stop:]]))
-                f[: mid.start], f[mid.stop:] = outer[: mid.start], outer[mid.start:]
-        else:
-            f = F(ts)
-        at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)  # brackets [t_k, t_k+1] holding a root
-        if not len(at):
-            raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
-                              "along the push normal", solver="bracket", status="no_root")
-        # the bracket nearest t = 0 (its distance to 0; 0 when it straddles it)
-        k = int(at[np.argmin(np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])))])
-        if scan == 0:
-            ts = np.linspace(ts[k], ts[k + 1], _SCAN_POINTS)
-    f0, f1 = float(f[k]), float(f[k + 1])
-    t = ts[k] if f0 == f1 else ts[k] + (ts[k + 1] - ts[k]) * f0 / (f0 - f1)
-    return p0 + float(t) * n
+    if np.any(out):  # no push passes: the nearest miss is reported, so every end's residual is needed
+        ends[out] = hr.solve_many(end_pts[out], nearest=near[out])[1]
+    k = int(np.argmin(ends))
+    return qs[k], float(ends[k]), None

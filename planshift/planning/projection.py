@@ -1,0 +1,83 @@
+"""The via point's projection onto the learned boundary F = 0 along the push normal (ours).
+
+Alg. II (b) moves an observed contact to the pushed group's present position (III.11); the
+point there is refined by min t² s.t. F([p₀ + t·n; y_pushed]) = 0 (III.12's F), which is
+one-dimensional and solved as such (:func:`_project`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from planshift.errors import SolverError
+
+
+def _projected(model, b, p0, y_pushed, n):
+    """:func:`_project`, with its SolverError returned rather than raised (the caller decides later)."""
+    try:
+        return _project(model, b, p0, y_pushed, n)
+    except SolverError as exc:
+        return exc
+
+
+
+#: how far along the push normal the via point may move from the contact it starts at
+PROJECT_REACH = 0.1
+#: points per scan: 41 over ±PROJECT_REACH is a 5 mm grid, the same again inside a bracket 0.125 mm
+_SCAN_POINTS = 41
+_SCAN_GRID = np.linspace(-PROJECT_REACH, PROJECT_REACH, _SCAN_POINTS)  # the first scan's (read-only)
+_SCAN_GRID.setflags(write=False)
+
+
+def _project(model, b, p0, y_pushed, n):
+    """The point p0 + t·n on F([p; y_pushed]) = 0 nearest p0: min t² s.t. F = 0, |t| ≤ PROJECT_REACH.
+
+    Along the push normal only: where to touch across the face comes from the observed
+    contacts; F says how close to the face the contact begins.  The problem is 1-D, so its
+    solution is the root of t ↦ F(p0 + t·n) nearest t = 0 — found by bracketing rather than
+    by an NLP from t = 0, which may stop at a farther root: F is scanned on a 5 mm grid (one
+    vectorised evaluation of the SVM), the sign change nearest 0 is scanned again on a
+    0.125 mm grid, and the root is the secant of that bracket (off by ~h²·F''/F' < 1e-7 for
+    a kernel width of centimetres).  Two SVM evaluations: ~0.3 ms instead of an IPOPT solve,
+    and no solver to build on a model's first plan.
+
+    Raises
+    ------
+    SolverError : F has no zero within PROJECT_REACH of p0 along n (status ``"no_root"``).
+    """
+    p0, n = np.asarray(p0, float), np.asarray(n, float)
+    rest = np.asarray(y_pushed, float).reshape(-1)
+
+    def F(t):
+        X = np.empty((len(t), len(p0) + len(rest)))
+        X[:, :len(p0)] = p0[None, :] + t[:, None] * n[None, :]
+        X[:, len(p0):] = rest
+        return b.F_rows(X)
+
+    ts = _SCAN_GRID
+    for scan in range(2):
+        if scan == 0:
+            # the middle of the grid first: a bracket there is nearer 0 than any outside it, so it
+            # is the whole scan's answer, bit for bit (the same grid points), at a fifth of the kernel
+            # evaluations — the contact a via point starts from is usually close to F = 0
+            mid = slice(_SCAN_POINTS // 2 - _SCAN_POINTS // 10, _SCAN_POINTS // 2 + _SCAN_POINTS // 10 + 1)
+            f_mid = F(ts[mid])
+            if np.any(np.sign(f_mid[:-1]) * np.sign(f_mid[1:]) <= 0):
+                ts, f = ts[mid], f_mid
+            else:  # the rest of the grid only: each row's F does not depend on the rows beside it
+                f = np.empty(_SCAN_POINTS)
+                f[mid] = f_mid
+                outer = F(np.concatenate([ts[: mid.start], ts[mid.stop:]]))
+                f[: mid.start], f[mid.stop:] = outer[: mid.start], outer[mid.start:]
+        else:
+            f = F(ts)
+        at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)  # brackets [t_k, t_k+1] holding a root
+        if not len(at):
+            raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
+                              "along the push normal", solver="bracket", status="no_root")
+        # the bracket nearest t = 0 (its distance to 0; 0 when it straddles it)
+        k = int(at[np.argmin(np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])))])
+        if scan == 0:
+            ts = np.linspace(ts[k], ts[k + 1], _SCAN_POINTS)
+    f0, f1 = float(f[k]), float(f[k + 1])
+    t = ts[k] if f0 == f1 else ts[k] + (ts[k + 1] - ts[k]) * f0 / (f0 - f1)
+    return p0 + float(t) * n
