@@ -115,3 +115,37 @@ def test_the_candidate_search_solves_no_point_the_sample_proves_outside():
             assert all(was_solved), name
     assert middle_out  # the last case's middle is proven out
     assert np.any(hr.proven_outside(np.array([q + 0.3 * radial for q in cases["none passes"][0]]))[0])
+
+
+def test_the_fine_scan_evaluating_the_near_half_first_picks_the_full_scans_bracket():
+    """Random F on fine grids left and right of t = 0 with 0-3 sign changes anywhere: the bracket
+    nearest 0 (and F at its ends) is the one the whole grid's evaluation gives, and the far half is
+    evaluated only when the near half holds no sign change."""
+    from planshift.planning.projection import _near_half_first
+
+    def nearest(ts, f):
+        at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)
+        if not len(at):
+            return None
+        return int(at[np.argmin(np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])))])
+
+    rng = np.random.default_rng(5)
+    far_calls = 0
+    for trial in range(400):
+        a = rng.uniform(0.0, 0.095)
+        ts = np.linspace(a, a + 0.005, 41) if trial % 2 else np.linspace(-a - 0.005, -a, 41)
+        roots = rng.uniform(ts[0], ts[-1], int(rng.integers(0, 4)))
+        coef = rng.uniform(0.5, 2.0)
+
+        def F(t):
+            return coef * np.prod([t - r for r in roots], axis=0) * (1 if trial % 3 else -1) + 0 * t
+        calls = []
+        f = _near_half_first(lambda t: (calls.append(len(t)), F(t))[1], ts)
+        full = F(ts)
+        k, want = nearest(ts, f), nearest(ts, full)
+        assert k == want, trial
+        if k is not None:
+            assert f[k] == full[k] and f[k + 1] == full[k + 1]
+        far_calls += len(calls) == 2
+        assert sum(calls) <= len(ts) and (len(calls) == 1 or want is None or sum(calls) == len(ts))
+    assert 50 < far_calls < 350

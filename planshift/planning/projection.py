@@ -69,7 +69,7 @@ def _project(model, b, p0, y_pushed, n):
                 outer = F(np.concatenate([ts[: mid.start], ts[mid.stop:]]))
                 f[: mid.start], f[mid.stop:] = outer[: mid.start], outer[mid.start:]
         else:
-            f = F(ts)
+            f = _near_half_first(F, ts)
         at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)  # brackets [t_k, t_k+1] holding a root
         if not len(at):
             raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
@@ -81,3 +81,24 @@ def _project(model, b, p0, y_pushed, n):
     f0, f1 = float(f[k]), float(f[k + 1])
     t = ts[k] if f0 == f1 else ts[k] + (ts[k + 1] - ts[k]) * f0 / (f0 - f1)
     return p0 + float(t) * n
+
+
+def _near_half_first(F, ts: np.ndarray) -> np.ndarray:
+    """F on the fine grid ``ts`` (one side of t = 0), the half nearer 0 first: if it holds a sign
+    change, the nearest one is there and the far half is left unevaluated (NaN, which brackets
+    nothing), else the far half too — the whole scan's answer bit for bit, since each row's F does
+    not depend on the rows beside it.  Half the kernel evaluations when the root is near the
+    contact; one more call when it is not (a larger model pays per row: 3.5× the support vectors
+    at 4× the budget)."""
+    f = np.full(len(ts), np.nan)
+    half = len(ts) // 2
+    if ts[0] >= 0:
+        near, far = slice(0, half + 1), slice(half + 1, len(ts))
+    elif ts[-1] <= 0:
+        near, far = slice(half, len(ts)), slice(0, half)
+    else:  # straddles 0 (not on the first scan's grid): no near side
+        return F(ts)
+    f[near] = F(ts[near])
+    if not np.any(np.sign(f[:-1]) * np.sign(f[1:]) <= 0):
+        f[far] = F(ts[far])
+    return f
