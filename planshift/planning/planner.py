@@ -525,12 +525,12 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
     out, near = hr.proven_outside(end_pts)
     if not np.all(out):  # the paths' ends first: cheap, and the likeliest points of a path to fail
         ends[~out] = hr.solve_many(end_pts[~out], nearest=near[~out])[1]
-    # the whole paths of the other candidates whose end is reachable, in one batch, taken in order
-    ok = [k for k in range(1, len(qs)) if ends[k] <= HAND_TOL]
-    paths = [hr.path_points(qs[k], qs[k] + shift, spacing=0.05) for k in ok]
-    res, cuts = hr.solve_many(np.vstack(paths))[1] if paths else None, np.cumsum([0] + [len(pp) for pp in paths])
-    for j, k in enumerate(ok):
-        miss = float(np.max(res[cuts[j]:cuts[j + 1]]))
+    # the whole paths of the other candidates whose end is reachable, in order, each on its own: the
+    # first the hand can follow is the answer, so the later ones are not solved (nor one proven out)
+    for k in [k for k in range(1, len(qs)) if ends[k] <= HAND_TOL]:
+        path = hr.path_points(qs[k], qs[k] + shift, spacing=0.05)
+        out_k, near_k = hr.proven_outside(path)
+        miss = math.inf if np.any(out_k) else float(np.max(hr.solve_many(path, nearest=near_k)[1]))
         if miss <= HAND_TOL:
             return qs[k], miss, None
     if np.any(out):  # no push passes: the nearest miss is reported, so every end's residual is needed
