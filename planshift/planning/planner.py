@@ -523,6 +523,7 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
             return qs[0], float(np.max(first)), None if also is None else r[len(first):]
     end_pts, ends = np.array([q + shift for q in qs]), np.full(len(qs), np.inf)
     out, near = hr.proven_outside(end_pts)
+    out[0] = True  # the middle's end is no candidate any more: solved, like those proven out, for the nearest miss
     if not np.all(out):  # the paths' ends first: cheap, and the likeliest points of a path to fail
         ends[~out] = hr.solve_many(end_pts[~out], nearest=near[~out])[1]
     # the whole paths of the other candidates whose end is reachable, in order, each on its own: the
@@ -533,7 +534,7 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
         miss = math.inf if np.any(out_k) else float(np.max(hr.solve_many(path, nearest=near_k)[1]))
         if miss <= HAND_TOL:
             return qs[k], miss, None
-    if np.any(out):  # no push passes: the nearest miss is reported, so every end's residual is needed
-        ends[out] = hr.solve_many(end_pts[out], nearest=near[out])[1]
+    # no push passes: the nearest miss is reported, so every end's residual is needed
+    ends[out] = hr.solve_many(end_pts[out], nearest=near[out])[1]
     k = int(np.argmin(ends))
     return qs[k], float(ends[k]), None
