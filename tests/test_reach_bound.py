@@ -93,6 +93,7 @@ def test_the_candidate_search_solves_no_point_the_sample_proves_outside():
     cases = {  # (candidates, shift, does a push pass)
         "the middle's push ends far out of reach": ([at(1.35, -0.3), at(1.6, -0.3), at(1.0, -0.3)], 0.2 * radial, True),
         "the middle's push passes": ([at(1.0, -0.3), at(1.0, -0.25)], 0.2 * radial, True),
+        "the middle's push fails, not proven out": ([at(1.35, -0.3), at(1.0, -0.3)], 0.1 * radial, True),
         "none passes": ([at(1.5, -0.3), at(1.45, -0.3), at(1.35, -0.3)], 0.3 * radial, False),
     }
     for name, (qs, shift, passes) in cases.items():
@@ -106,6 +107,8 @@ def test_the_candidate_search_solves_no_point_the_sample_proves_outside():
         assert len(calls) == (0 if middle_out else 1), name  # the middle's projection only if it may pass
         ends = np.array([q + shift for q in qs])
         was_solved = [any(np.array_equal(e, p) for p in pts) for e in ends]
+        # the middle's end is solved once at most (with its path), not again among the other ends
+        assert np.sum(np.all(np.abs(pts - ends[0]) < 1e-12, axis=1)) <= 1, name
         if middle_out:  # none of the middle's path was solved
             path = hr.path_points(qs[0], qs[0] + shift, spacing=0.05)
             assert not any(np.array_equal(e, p) for e in path[:-1] for p in pts), name
