@@ -69,7 +69,8 @@ def _project(model, b, p0, y_pushed, n):
                 outer = F(np.concatenate([ts[: mid.start], ts[mid.stop:]]))
                 f[: mid.start], f[mid.stop:] = outer[: mid.start], outer[mid.start:]
         else:
-            f = _near_half_first(F, ts)
+            # halves only where a row costs enough: each call has a fixed cost (~15 numpy calls)
+            f = _near_half_first(F, ts) if len(ts) * _n_terms(b) >= _HALVES_MIN_TERMS else F(ts)
         at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)  # brackets [t_k, t_k+1] holding a root
         if not len(at):
             raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
@@ -81,6 +82,19 @@ def _project(model, b, p0, y_pushed, n):
     f0, f1 = float(f[k]), float(f[k + 1])
     t = ts[k] if f0 == f1 else ts[k] + (ts[k + 1] - ts[k]) * f0 / (f0 - f1)
     return p0 + float(t) * n
+
+
+#: kernel terms (rows × support vectors) of a fine scan from which its near half is evaluated first.
+#: Measured (bench/README.md, branch issue13j): a call costs ~45 µs, a term ~0.02 µs; at the paper
+#: model's 156 support vectors the second call cost more than the halves saved (a T3 plan's F 0.45 →
+#: 0.6 ms), at 4× the budget's 485–709 the halves save (a 41-row scan there is ~0.5 ms)
+_HALVES_MIN_TERMS = _SCAN_POINTS * 400
+
+
+def _n_terms(b) -> int:
+    """Support vectors in F's kernel expansion (0 when F is not a fitted BoundarySVM's)."""
+    A = getattr(getattr(b, "svm", None), "_A", None)
+    return 0 if A is None else len(A)
 
 
 def _near_half_first(F, ts: np.ndarray) -> np.ndarray:
