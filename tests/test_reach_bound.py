@@ -10,8 +10,7 @@ HAND_TOL; the via point's candidate search then does not solve it.  What must ho
 * a point proven outside has a Gauss–Newton residual above HAND_TOL (so no reach decision changes),
   and the bound proves most points well outside;
 * the candidate search solves no point the bound proves outside unless it must report the nearest
-  miss, makes the middle's projection only when the middle's push may pass, and answers as the full
-  search does.
+  miss (nor the middle's push end twice), and answers as the full search does.
 """
 from __future__ import annotations
 
@@ -98,13 +97,11 @@ def test_the_candidate_search_solves_no_point_the_sample_proves_outside():
     }
     for name, (qs, shift, passes) in cases.items():
         solved.clear()
-        calls = []
-        got = _followable(hr, qs, shift, also=lambda: (calls.append(1), qs[0] + 0.01)[1])
+        got = _followable(hr, qs, shift, also=qs[0] + 0.01)
         pts = np.vstack(solved)
         want = _full_search(hr, qs, shift)
         assert np.array_equal(got[0], want[0]) and got[1] == want[1], name
         middle_out = np.any(hr.proven_outside(hr.path_points(qs[0], qs[0] + shift, spacing=0.05))[0])
-        assert len(calls) == (0 if middle_out else 1), name  # the middle's projection only if it may pass
         ends = np.array([q + shift for q in qs])
         was_solved = [any(np.array_equal(e, p) for p in pts) for e in ends]
         # the middle's end is solved once at most (with its path), not again among the other ends

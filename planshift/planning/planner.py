@@ -421,15 +421,13 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         if pushed_total is not None and b.pusher == 0:
             # the middle candidate usually passes: its projection is solved for the hand's reach in
             # the same call as its push (each point on its own, so no residual changes), which saves
-            # the reach solve of _out_of_reach below; it is made only once that push may pass
-            made = []
-
-            def middle():
-                made.append(_projected(model, b, qs[0], y_pushed, n_out))
-                return made[0] if isinstance(made[0], np.ndarray) else None
-            p0, info_reach, r_first = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total), also=middle)
-            # (if the middle's push did not pass, the one chosen is projected below)
-            first = made[0] if r_first is not None else None
+            # the reach solve of _out_of_reach below (made first: a KD query of its own would cost
+            # every plan ~60 µs, more than the projection a middle proven out of reach wastes)
+            first = _projected(model, b, qs[0], y_pushed, n_out)
+            p0, info_reach, r_first = _followable(hand_reach(model), qs, gmap.dfollow(pushed_total),
+                                                  also=first if isinstance(first, np.ndarray) else None)
+            if r_first is None:
+                first = None  # the middle's push did not pass: the one chosen is projected below
     else:
         p0, info_reach, first = np.array([median(c) for c in cand.T]), 0.0, None
     info = {"s_label": s_label, "pushed_at_plan": y_pushed.tolist(), "normal": n_out.tolist(),
@@ -501,8 +499,7 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
     """(candidate, residual, residuals of ``also``): the first of ``qs`` (the face's middle first)
     whose whole push, the segment q → q + shift, the hand can follow (largest residual ≤ HAND_TOL);
     if none can, the one whose push ends nearest the reach, with that distance (DESIGN 10).  ``also``:
-    points solved with the middle candidate's push (or a function making them, called only if that push
-    is not proven out of reach; None: no points); their residuals are returned if it passes, else None.
+    points solved with the middle candidate's push; their residuals are returned if it passes, else None.
 
     The middle candidate's path is solved first: it usually passes, and then nothing else is.  Out-of-reach
     points cost the most (Gauss–Newton restarts), and where only the decision is used a point the reach
@@ -511,16 +508,12 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
     solved on its own (:meth:`HandReach.solve_many`), so the answer is the full search's.
     """
     path = hr.path_points(qs[0], qs[0] + shift, spacing=0.05)
-    out, near = hr.proven_outside(path)
-    if not np.any(out):
-        also = also() if callable(also) else also
-        if also is not None:
-            also = np.atleast_2d(also)
-            path, near = np.vstack([path, also]), np.concatenate([near, hr.proven_outside(also)[1]])
-        r = hr.solve_many(path, nearest=near)[1]
-        first = r[:len(r) - (0 if also is None else len(also))]
-        if float(np.max(first)) <= HAND_TOL:
-            return qs[0], float(np.max(first)), None if also is None else r[len(first):]
+    pts = path if also is None else np.vstack([path, np.atleast_2d(also)])
+    out, near = hr.proven_outside(pts)  # one KD query (~60 µs a call here), which solve_many reuses
+    if not np.any(out[:len(path)]):
+        r = hr.solve_many(pts, nearest=near)[1]
+        if float(np.max(r[:len(path)])) <= HAND_TOL:
+            return qs[0], float(np.max(r[:len(path)])), None if also is None else r[len(path):]
     end_pts, ends = np.array([q + shift for q in qs]), np.full(len(qs), np.inf)
     out, near = hr.proven_outside(end_pts)
     out[0] = True  # the middle's end is no candidate any more: solved, like those proven out, for the nearest miss
