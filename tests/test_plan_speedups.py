@@ -20,7 +20,7 @@ from planshift.errors import ModelFormatError, SolverError, UnreachableTargetErr
 from planshift.learning.reach_chain import HAND_TOL, HandReach
 from planshift.mapping.adapters import GroupMap
 from planshift.mapping.kinematic import KinematicMap
-from planshift.planning.planner import _project
+from planshift.planning.projection import _project
 from planshift.world.oracle import forward
 from planshift.world.scene import load_scene
 

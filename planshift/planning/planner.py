@@ -34,7 +34,7 @@ from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
 from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
-from planshift.planning.projection import _project, _projected  # noqa: F401 (tests import _project here)
+from planshift.planning.projection import _projected
 from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_contacts, _follow_past_data,
                                              _moved, _past_data, _pusher_ends, _rail_of)
 from planshift.validation import finite_vector
@@ -340,7 +340,7 @@ def _via_points(model, y, chain, g, goal):
     The face of group k+1 that group k must touch is the one whose observed pushes move
     k+1 toward its own next subgoal — the target for the tip, else the next via point.
     So the last link is decided first.  Each point is an observed contact moved to the
-    object's present position (III.11), then projected onto F = 0 (:func:`_project`).
+    object's present position (III.11), then projected onto F = 0 (:func:`planshift.planning.projection._project`).
     """
     links = list(zip(chain, chain[1:]))
     nxt_goal = goal

@@ -19,7 +19,6 @@ def _projected(model, b, p0, y_pushed, n):
         return exc
 
 
-
 #: how far along the push normal the via point may move from the contact it starts at
 PROJECT_REACH = 0.1
 #: points per scan: 41 over ±PROJECT_REACH is a 5 mm grid, the same again inside a bracket 0.125 mm
