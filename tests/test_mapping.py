@@ -121,6 +121,23 @@ def test_push_map_is_robust_to_partial_contacts_and_learns_local_geometry():
     assert pm.support([0.0, -0.1, 0.7]) > pm.support([5.0, 5.0, 5.0])
 
 
+def test_a_push_maps_training_error_is_computed_when_asked_and_follows_a_refit():
+    """rmse_ is the local fit's RMS error at every pushing step; it is computed on first use (an
+    O(N²) pass nothing in the library reads), so a refit must not keep the old fit's value."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-0.2, 0.2, (150, 3))
+    du = rng.normal(0.0, 0.02, (150, 2))
+    pm = PushMap()
+    for noise in (1e-3, 2e-2):
+        dv = du[:, :1] + noise * rng.standard_normal((150, 1))
+        pm.fit(x, du, dv)
+        res = dv - np.einsum("nji,ni->nj", pm.jacobian(x), du)
+        assert pm.rmse_ == pytest.approx(float(np.sqrt(np.mean(res**2))), rel=1e-12)
+        assert 0.5 * noise < pm.rmse_ < 2.0 * noise
+    with pytest.raises(NotFittedError):
+        PushMap().rmse_
+
+
 def test_a_push_map_fitted_on_strided_views_reloads_bit_for_bit():
     """The learner fits on column slices of its data; a model file stores contiguous copies and refits
     on load.  Both must give the same bits, or a saved model is not the model that was learned."""

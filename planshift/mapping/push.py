@@ -115,9 +115,23 @@ class PushMap:
         self.u2_ = float(np.mean(np.sum(du**2, axis=1))) or 1.0
         self.P_global_, self.scale_ = robust_linear(du, dv)       # (d_j, d_i), residual scale
         self.bandwidth_ = self._select_bandwidth() if bandwidth is None else float(bandwidth)
-        res = dv - np.einsum("nji,ni->nj", self._local_P(self.Z_, self.bandwidth_), du)
-        self.rmse_ = float(np.sqrt(np.mean(res**2)))
+        self.__dict__.pop("_rmse", None)
         return self
+
+    @property
+    def rmse_(self) -> float:
+        """Training RMS error of the local fit at every pushing step.
+
+        Computed on first use, not in :meth:`fit`: it is a local fit at each of the N steps
+        against all N (O(N²)), nothing in the library reads it, and every fit during learning and
+        every model load would pay for it (0.46 s of a 0.9 s load at 4x the budget).
+        """
+        self._require()
+        cached = self.__dict__.get("_rmse")
+        if cached is None:
+            res = self.dv_ - np.einsum("nji,ni->nj", self._local_P(self.Z_, self.bandwidth_), self.du_)
+            cached = self._rmse = float(np.sqrt(np.mean(res**2)))
+        return cached
 
     def _weights(self, Zq: np.ndarray, h: float) -> np.ndarray:
         if np.isinf(h):
