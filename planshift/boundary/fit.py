@@ -51,9 +51,10 @@ from scipy.sparse.csgraph import (
 from scipy.spatial.distance import cdist
 
 from planshift.boundary.curve import NODE_F_TOL, BoundaryCurve, segment_coefficients
-from planshift.boundary.nlp import curve_solver, point_solver, project_solver, solve
+from planshift.boundary.nlp import Discriminant, curve_solver, point_solver, project_solver, solve
 from planshift.boundary.nlp import ipopt_options as _ipopt_options
 from planshift.boundary.point import Boundary, BoundaryPoint, boundary_from_arrays
+from planshift.boundary.svm.estimator import BoundarySVM
 from planshift.errors import InvalidInputError, SolverError
 
 __all__ = [
@@ -100,10 +101,14 @@ def fit_boundary(
 
     Parameters
     ----------
-    F : casadi.Function
+    F : casadi.Function or fitted BoundarySVM
         The SVM discrimination function: one input ``x = [y_lower; y_upper]``
         (``dim + m`` entries, any shape with that many elements), scalar
-        output; ``F > 0`` on mode i's side, ``F < 0`` on mode j's.
+        output; ``F > 0`` on mode i's side, ``F < 0`` on mode j's.  Pass the
+        fitted :class:`~planshift.boundary.svm.estimator.BoundarySVM` itself
+        when you have it: its NLPs are then built from its vectorised kernel
+        expansion (:mod:`planshift.boundary.nlp`), at a cost that does not
+        grow with its support vectors.
     upper_value : float or array_like, shape (m,)
         The discretised upper-group value ``y_d^(j)`` (III.24), e.g. the bin
         centre of the box position.
@@ -148,9 +153,12 @@ def fit_boundary(
     Raises
     ------
     InvalidInputError
-        ``F`` is not a one-input scalar ``casadi.Function`` of the right size,
+        ``F`` is neither a one-input scalar ``casadi.Function`` of the right size
+        nor a BoundarySVM,
         data contain NaN/inf, too few points, bad parameters, ``F`` is not
         finite or constant over the data region.
+    NotFittedError
+        ``F`` is a BoundarySVM that has not been fitted.
     SolverError
         IPOPT did not converge (``solver="ipopt"``, ``status`` its return
         status), or CasADi failed while evaluating the NLP.
@@ -166,7 +174,7 @@ def fit_boundary(
     >>> c.ok
     True
     """
-    Fc, dim, upper = _canonical_F(F, upper_value, data_lower)
+    D, F_eval, F_grad, dim, upper = _canonical_F(F, upper_value, data_lower)
     data = _check_data(data_lower, dim)
     if isinstance(n_nodes, bool) or not isinstance(n_nodes, (int, np.integer)) or n_nodes < 3:
         raise InvalidInputError(f"n_nodes must be an integer ≥ 3, got {n_nodes!r}")
@@ -190,7 +198,6 @@ def fit_boundary(
             f"need at least {min_points} distinct boundary points, got {data.shape[0]}"
         )
 
-    F_eval = _numeric_F(Fc, upper)
     lo_box, hi_box = _box(data)
     if f_range is None:
         f_range = _estimate_f_range(F_eval, data, lo_box, hi_box)
@@ -209,7 +216,7 @@ def fit_boundary(
     for idx, comp in enumerate(comps):
         pts = data[comp]
         if dim == 1:
-            p = _fit_point(F, Fc, F_eval, upper, pts, f_range, opts, idx)
+            p = _fit_point(D, F_eval, upper, pts, f_range, opts, idx)
             # Two components that find the same root were one boundary point
             # (split by noise): keep it once.
             tol = 1e-6 * float(np.max(hi_box - lo_box))
@@ -217,7 +224,7 @@ def fit_boundary(
                 out.append(p)
         else:
             out.append(
-                _fit_curve(F, Fc, F_eval, upper, pts, f_range, n_nodes, alpha_ext, alpha_int,
+                _fit_curve(D, F_eval, F_grad, upper, pts, f_range, n_nodes, alpha_ext, alpha_int,
                            opts, idx)
             )
     return out
@@ -260,23 +267,35 @@ def boundary_stats(parts: Sequence[Boundary], tol: float = NODE_F_TOL) -> dict[s
 
 
 # ---------------------------------------------------------------- validation
-def _canonical_F(F: Any, upper_value: Any, data_lower: Any) -> tuple[ca.Function, int, np.ndarray]:
-    """Wrap F as ``x (n_x × 1) ↦ scalar`` so that ``map`` and symbolic calls
-    do not depend on whether the SVM author chose a row or a column input."""
-    if not isinstance(F, ca.Function):
-        raise InvalidInputError(f"F must be a casadi.Function, got {type(F).__name__}")
-    if F.n_in() != 1 or F.n_out() < 1 or F.numel_out(0) != 1:
+def _canonical_F(F: Any, upper_value: Any, data_lower: Any):
+    """F as the NLPs (:class:`~planshift.boundary.nlp.Discriminant`) and the numeric
+    steps see it, with ``dim`` and the upper value checked.
+
+    An opaque Function is wrapped as ``x (n_x × 1) ↦ scalar`` so that ``map``
+    and symbolic calls do not depend on whether its author chose a row or a
+    column input; F and ∇F on data are then CasADi evaluations of it.  A
+    fitted BoundarySVM is evaluated by its own numpy methods (the arithmetic
+    of every other use of the model) and gives the NLPs its vectorised MX form.
+    """
+    if isinstance(F, BoundarySVM):
+        F._check_fitted()
+        n_x = int(F.n_features_in_)
+    elif isinstance(F, ca.Function):
+        if F.n_in() != 1 or F.n_out() < 1 or F.numel_out(0) != 1:
+            raise InvalidInputError(
+                f"F must have one input and a scalar first output, got {F.n_in()} inputs, "
+                f"output of {F.numel_out(0) if F.n_out() else 0} elements"
+            )
+        n_x = F.numel_in(0)
+    else:
         raise InvalidInputError(
-            f"F must have one input and a scalar first output, got {F.n_in()} inputs, "
-            f"output of {F.numel_out(0) if F.n_out() else 0} elements"
-        )
+            f"F must be a casadi.Function or a fitted BoundarySVM, got {type(F).__name__}")
     try:
         upper = np.asarray(upper_value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:
         raise InvalidInputError(f"upper_value must be numeric: {exc}") from None
     if not np.all(np.isfinite(upper)):
         raise InvalidInputError("upper_value contains NaN or inf")
-    n_x = F.numel_in(0)
     dim = n_x - upper.size
     try:
         shape = np.shape(data_lower)
@@ -288,9 +307,16 @@ def _canonical_F(F: Any, upper_value: Any, data_lower: Any) -> tuple[ca.Function
             f"F takes {n_x} inputs but upper_value has {upper.size} and data_lower rows "
             f"have {got}; expected x = [y_lower; y_upper]"
         )
+    if isinstance(F, BoundarySVM):
+        def rows(points: np.ndarray) -> np.ndarray:
+            pts = np.atleast_2d(points)
+            return np.hstack([pts, np.repeat(upper[None, :], pts.shape[0], axis=0)])
+
+        return (Discriminant.of_svm(F), lambda pts: F.decision_function(rows(pts)),
+                lambda pts: F.gradient(rows(pts))[:, :dim], dim, upper)
     x = ca.MX.sym("x", n_x)
     Fc = ca.Function("F_canonical", [x], [ca.reshape(F(ca.reshape(x, F.size_in(0)))[0], 1, 1)])
-    return Fc, dim, upper
+    return Discriminant.of_function(Fc, F), _numeric_F(Fc, upper), _grad_lower(Fc, upper, dim), dim, upper
 
 
 def _positive(name: str, value: Any) -> float:
@@ -453,22 +479,26 @@ def _orient(F_eval_grad, path_pts: np.ndarray) -> bool:
 
 
 def _grad_lower(Fc: ca.Function, upper: np.ndarray, dim: int):
-    x = ca.MX.sym("x", Fc.numel_in(0))
-    J = ca.Function("dF", [x], [ca.jacobian(Fc(x), x)[:, :dim].T])
+    """∂F/∂y_lower at lower-group points; its Jacobian Function is built on first use
+    (once per call of fit_boundary, not per component)."""
+    J: list = []
 
     def evaluate(points: np.ndarray) -> np.ndarray:
+        if not J:
+            x = ca.MX.sym("x", Fc.numel_in(0))
+            J.append(ca.Function("dF", [x], [ca.jacobian(Fc(x), x)[:, :dim].T]))
         X = np.vstack([points.T, np.repeat(upper[:, None], points.shape[0], axis=1)])
-        return np.asarray(J.map(points.shape[0])(X)).T
+        return np.asarray(J[0].map(points.shape[0])(X)).T
 
     return evaluate
 
 
 # ---------------------------------------------------------------- fitting
-def _fit_curve(F, Fc, F_eval, upper, pts, f_range, n_nodes, alpha_ext, alpha_int, opts, idx):
+def _fit_curve(D, F_eval, F_grad, upper, pts, f_range, n_nodes, alpha_ext, alpha_int, opts, idx):
     dim = pts.shape[1]
     L = n_nodes - 1
     path_pts = pts[_backbone(pts)]
-    if _orient(_grad_lower(Fc, upper, dim), path_pts):
+    if _orient(F_grad, path_pts):
         path_pts = path_pts[::-1]
     init, ell = _initial_nodes(path_pts, n_nodes)
     if not ell > 0.0:
@@ -476,11 +506,11 @@ def _fit_curve(F, Fc, F_eval, upper, pts, f_range, n_nodes, alpha_ext, alpha_int
     lo, hi = _box(pts)  # keep nodes near their data; F far away is SVM guesswork
     # End nodes: the two extreme observed data of the component (the paper),
     # unless F puts a datum off its own zero level (see _END_F_TOL).
-    q0 = _end_node(F, Fc, F_eval, upper, path_pts[0], f_range, ell, lo, hi, opts)
-    qL = _end_node(F, Fc, F_eval, upper, path_pts[-1], f_range, ell, lo, hi, opts)
+    q0 = _end_node(D, F_eval, upper, path_pts[0], f_range, ell, lo, hi, opts)
+    qL = _end_node(D, F_eval, upper, path_pts[-1], f_range, ell, lo, hi, opts)
     init[0], init[-1] = q0, qL
 
-    entry = curve_solver(F, Fc, n_nodes, dim, upper.size, opts)
+    entry = curve_solver(D, n_nodes, dim, upper.size, opts)
     args = {
         "x0": init[1:-1].reshape(-1),  # row k = node k+1 = column of W (vec)
         "lbx": np.tile(lo, L - 1),
@@ -494,12 +524,12 @@ def _fit_curve(F, Fc, F_eval, upper, pts, f_range, n_nodes, alpha_ext, alpha_int
     return BoundaryCurve(nodes, upper, F_eval(nodes), f_range)
 
 
-def _end_node(F, Fc, F_eval, upper, datum, f_range, ell, lo, hi, opts) -> np.ndarray:
+def _end_node(D, F_eval, upper, datum, f_range, ell, lo, hi, opts) -> np.ndarray:
     """The datum itself if F agrees it is on the boundary, else the nearest
     point of F = 0 to it (projection NLP); the datum if that projection fails."""
     if abs(float(F_eval(datum[None, :])[0])) <= _END_F_TOL * f_range:
         return datum
-    entry = project_solver(F, Fc, datum.size, upper.size, opts)
+    entry = project_solver(D, datum.size, upper.size, opts)
     args = {"x0": datum, "lbx": lo, "ubx": hi, "lbg": 0.0, "ubg": 0.0,
             "p": np.concatenate([datum, upper, [1.0 / f_range, 1.0 / ell]])}
     try:
@@ -508,10 +538,10 @@ def _end_node(F, Fc, F_eval, upper, datum, f_range, ell, lo, hi, opts) -> np.nda
         return datum  # no zero of F nearby: keep the paper's choice; the check reports it
 
 
-def _fit_point(F, Fc, F_eval, upper, pts, f_range, opts, idx):
+def _fit_point(D, F_eval, upper, pts, f_range, opts, idx):
     """0-D boundary: minimise Φ = (F/f_range)² on the line — III.21 with
     ``E_int ≡ 0`` — started at the component's median, kept near its data."""
-    entry = point_solver(F, Fc, upper.size, opts)
+    entry = point_solver(D, upper.size, opts)
     lo, hi = _box(pts)
     args = {
         "x0": float(np.median(pts[:, 0])),

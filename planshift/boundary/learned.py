@@ -67,7 +67,8 @@ class Boundary:
         return np.asarray(self.svm.gradient(np.asarray(x, float)[None, :])[0], float)
 
     def casadi(self):
-        if self._fc is None:  # one Function object, so the curve NLP's solver cache is reused
+        """F (III.12) as an SX ``casadi.Function`` of x = [y(pusher); y(pushed)], made once."""
+        if self._fc is None:
             self._fc = self.svm.casadi_function()
         return self._fc
 
@@ -93,7 +94,9 @@ class Boundary:
             centre = bin_centre(lab, self.bin_width)
             self.contacts[lab] = X[m, :nl].copy()
             try:
-                parts = fit_boundary(self.casadi(), centre, X[m, :nl], n_nodes=n_nodes, f_range=self.f_range)
+                # the SVM itself, not its SX Function: the NLPs are then built from its vectorised
+                # kernel expansion, at a cost that does not grow with its support vectors
+                parts = fit_boundary(self.svm, centre, X[m, :nl], n_nodes=n_nodes, f_range=self.f_range)
             except (SolverError, PlanshiftError) as exc:
                 self.curve_errors[lab] = str(exc)
                 continue

@@ -12,20 +12,36 @@ the paper uses plain gradient descent, III.25):
   node whose datum the learned ``F`` puts off the boundary.
 
 Everything that changes between bins and components (end nodes, the upper
-value ``y_d``, ``f_range``, the weights) is an NLP *parameter*, so the solver
-— whose construction (SX expansion, exact Hessian) costs far more than a
-solve for an SVM with hundreds of support vectors — is built once per
-``F`` and reused for every bin of a boundary.  Solvers are cached by the
-identity of ``F`` (a reference is kept, so an id cannot be recycled), guarded
-by a lock each, because one CasADi Function is not safe to call from two
-threads at once.
+value ``y_d``, ``f_range``, the weights) is an NLP *parameter*, so a solver is
+built once per ``F`` and reused for every bin of a boundary.  How it is built
+depends on what ``F`` is (:class:`Discriminant`):
+
+* an opaque ``casadi.Function`` (a user's F): the NLP is SX-expanded with an
+  exact SX Hessian — fast to solve, but its construction grows with the size
+  of F's expression graph;
+* a fitted :class:`~planshift.boundary.svm.estimator.BoundarySVM`: F over all
+  nodes of a curve is one MX graph of matrix operations over every support
+  vector (``BoundarySVM.casadi_expression``), not expanded, and the curve
+  NLP's Hessian of the Lagrangian is handed to IPOPT as the sum of the two
+  energies' Hessians taken apart (``hess_lag``): ``E_ext`` couples only the
+  coordinates of one node, so CasADi's coloured AD needs ``dim`` sweeps for
+  it instead of one per variable (``E_int`` couples every node; its Hessian
+  is constant).  Building is then independent of the number of support
+  vectors (~0.01–0.05 s against 0.4–3 s expanded at 140–880), and each solve
+  no slower (bench/README.md, branch ``issue13l``).
+
+Solvers are cached by what they were built from (an opaque Function by its
+identity, a reference kept so the id cannot be recycled; an SVM by a digest of
+its arrays), each guarded by a lock, because one CasADi Function is not safe
+to call from two threads at once.
 """
 from __future__ import annotations
 
+import hashlib
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import casadi as ca
 import numpy as np
@@ -33,7 +49,8 @@ import numpy as np
 from planshift.boundary.curve import curvature_map
 from planshift.errors import SolverError
 
-__all__ = ["IPOPT_OK", "ipopt_options", "curve_solver", "point_solver", "project_solver", "solve"]
+__all__ = ["IPOPT_OK", "Discriminant", "ipopt_options", "curve_solver", "point_solver",
+           "project_solver", "solve"]
 
 #: IPOPT return statuses accepted as a converged fit.
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -45,9 +62,55 @@ _cache_lock = threading.Lock()
 
 @dataclass
 class _Entry:
-    F: ca.Function  # keeps id(F) in the key valid
+    held: Any  # what the key names (an opaque F keeps id(F) in the key valid)
     solver: ca.Function
     lock: threading.Lock
+
+
+@dataclass(frozen=True)
+class Discriminant:
+    """F as the NLPs see it: F at every column of an MX matrix, and how to build.
+
+    Attributes
+    ----------
+    key : tuple
+        What the solver cache tells this F apart by.
+    n_x : int
+        Entries of ``x = [y_lower; y_upper]``.
+    columns : callable
+        ``X`` (MX, n_x × N) ↦ F at each column (MX, 1 × N).
+    expand : bool
+        True: SX-expand the NLPs (an opaque Function); False: keep the MX graph
+        and hand IPOPT the curve NLP's Hessian by parts (an SVM).
+    held : object
+        Kept alive with the cached solvers (see ``key``).
+    """
+
+    key: tuple
+    n_x: int
+    columns: Callable[[Any], Any]
+    expand: bool
+    held: Any = None
+
+    @classmethod
+    def of_function(cls, Fc: ca.Function, F: ca.Function) -> "Discriminant":
+        """An opaque F, canonical form ``Fc`` (x (n_x×1) ↦ scalar), mapped over columns."""
+        def columns(X):
+            return Fc(X) if X.shape[1] == 1 else Fc.map(X.shape[1])(X)
+
+        return cls(("function", id(F)), Fc.numel_in(0), columns, True, F)
+
+    @classmethod
+    def of_svm(cls, svm) -> "Discriminant":
+        """A fitted BoundarySVM: its vectorised kernel expansion (III.12), keyed by its arrays,
+        so a refit in place is a new F and two boundaries with the same SVM share solvers."""
+        h = hashlib.blake2b(digest_size=16)
+        for arr in (svm._A, svm.dual_coef_, svm.scaler_.mean, svm.scaler_.scale,
+                    np.array([svm.sigma_, svm.intercept_], float)):
+            a = np.ascontiguousarray(arr, dtype=float)
+            h.update(repr(a.shape).encode())
+            h.update(a.tobytes())
+        return cls(("svm", h.hexdigest()), int(svm.n_features_in_), svm.casadi_expression, False)
 
 
 def ipopt_options(extra: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -69,18 +132,18 @@ def ipopt_options(extra: Mapping[str, Any] | None) -> dict[str, Any]:
     return opts
 
 
-def _key(kind: str, F: ca.Function, shape: tuple, opts: dict) -> tuple:
-    return (kind, id(F), shape, tuple(sorted((k, repr(v)) for k, v in opts.items())))
+def _key(kind: str, D: Discriminant, shape: tuple, opts: dict) -> tuple:
+    return (kind, D.key, shape, tuple(sorted((k, repr(v)) for k, v in opts.items())))
 
 
-def _cached(key: tuple, F: ca.Function, build) -> _Entry:
+def _cached(key: tuple, D: Discriminant, build) -> _Entry:
     with _cache_lock:
         entry = _cache.get(key)
-        if entry is not None and entry.F is F:
+        if entry is not None and entry.held is D.held:
             _cache.move_to_end(key)
             return entry
     solver = build()  # outside the lock: building can take a while
-    entry = _Entry(F, solver, threading.Lock())
+    entry = _Entry(D.held, solver, threading.Lock())
     with _cache_lock:
         _cache[key] = entry
         _cache.move_to_end(key)
@@ -89,10 +152,13 @@ def _cached(key: tuple, F: ca.Function, build) -> _Entry:
     return entry
 
 
-def _nlpsol(name: str, nlp: dict, opts: dict) -> ca.Function:
+def _nlpsol(name: str, nlp: dict, opts: dict, expand: bool = True) -> ca.Function:
     try:
-        return ca.nlpsol(name, "ipopt", nlp, {**opts, "expand": True})
+        return ca.nlpsol(name, "ipopt", nlp, {**opts, "expand": expand})
     except RuntimeError:
+        if not expand:
+            raise SolverError(f"could not build the IPOPT problem {name}",
+                              solver="ipopt", status="build_failed") from None
         # expand needs an SX form of every operation in F; fall back to MX.
         try:
             return ca.nlpsol(name, "ipopt", nlp, {**opts, "expand": False})
@@ -101,9 +167,22 @@ def _nlpsol(name: str, nlp: dict, opts: dict) -> ca.Function:
                               solver="ipopt", status="build_failed") from None
 
 
-def curve_solver(F: ca.Function, Fc: ca.Function, n_nodes: int, dim: int, m: int,
-                 opts: dict) -> _Entry:
-    """Cached curve NLP for ``F`` (canonical form ``Fc``: x (n_x×1) ↦ scalar).
+def _hessian_by_parts(x, p, parts) -> ca.Function:
+    """``hess_lag`` for an unconstrained NLP ``f = Σ w_i E_i``: ``σ Σ w_i ∇²E_i`` (upper triangle).
+
+    CasADi would otherwise colour the Hessian of the sum, whose sparsity is that
+    of its densest part; each part's own sparsity needs fewer AD sweeps.
+    """
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", 0, 1)
+    H = 0
+    for w, E in parts:
+        H = H + w * ca.hessian(E, x)[0]
+    return ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(lam_f * H)],
+                       ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
+
+def curve_solver(D: Discriminant, n_nodes: int, dim: int, m: int, opts: dict) -> _Entry:
+    """Cached curve NLP for ``F``.
 
     Decision variables: ``vec`` of the (dim × L-1) interior-node matrix.
     Parameters ``p = [q_0; q_L; y_d; 1/f_range; w_ext; w_int]``.
@@ -117,17 +196,19 @@ def curve_solver(F: ca.Function, Fc: ca.Function, n_nodes: int, dim: int, m: int
         upper = p[2 * dim:2 * dim + m]
         inv_f, w_ext, w_int = p[2 * dim + m], p[2 * dim + m + 1], p[2 * dim + m + 2]
         Q = ca.horzcat(q0, W, qL)  # dim × (L+1); end nodes fixed, as in the paper
-        Fk = Fc.map(L + 1)(ca.vertcat(Q, ca.repmat(upper, 1, L + 1)))
+        Fk = D.columns(ca.vertcat(Q, ca.repmat(upper, 1, L + 1)))
         E_ext = ca.sumsqr(Fk * inv_f)  # III.24, Φ = F², F made unit-free
         G = ca.DM(curvature_map(L))  # v2 = G q
         E_int = 4.0 * ca.sumsqr(ca.mtimes(Q, G.T))  # III.23
-        nlp = {"x": ca.vec(W), "p": p, "f": w_ext * E_ext + w_int * E_int}  # III.21
-        return _nlpsol(f"boundary_curve_L{L}", nlp, opts)
+        x = ca.vec(W)
+        nlp = {"x": x, "p": p, "f": w_ext * E_ext + w_int * E_int}  # III.21
+        extra = {} if D.expand else {"hess_lag": _hessian_by_parts(x, p, [(w_ext, E_ext), (w_int, E_int)])}
+        return _nlpsol(f"boundary_curve_L{L}", nlp, {**opts, **extra}, D.expand)
 
-    return _cached(_key("curve", F, (n_nodes, dim, m), opts), F, build)
+    return _cached(_key("curve", D, (n_nodes, dim, m), opts), D, build)
 
 
-def point_solver(F: ca.Function, Fc: ca.Function, m: int, opts: dict) -> _Entry:
+def point_solver(D: Discriminant, m: int, opts: dict) -> _Entry:
     """Cached 0-D NLP: minimise ``(F([y; y_d]) / f_range)²`` over scalar ``y``.
 
     Parameters ``p = [y_d; 1/f_range]``.
@@ -136,13 +217,13 @@ def point_solver(F: ca.Function, Fc: ca.Function, m: int, opts: dict) -> _Entry:
     def build() -> ca.Function:
         y = ca.MX.sym("y", 1)
         p = ca.MX.sym("p", m + 1)
-        f = Fc(ca.vertcat(y, p[0:m])) * p[m]
-        return _nlpsol("boundary_point", {"x": y, "p": p, "f": ca.sumsqr(f)}, opts)
+        f = D.columns(ca.vertcat(y, p[0:m])) * p[m]
+        return _nlpsol("boundary_point", {"x": y, "p": p, "f": ca.sumsqr(f)}, opts, D.expand)
 
-    return _cached(_key("point", F, (m,), opts), F, build)
+    return _cached(_key("point", D, (m,), opts), D, build)
 
 
-def project_solver(F: ca.Function, Fc: ca.Function, dim: int, m: int, opts: dict) -> _Entry:
+def project_solver(D: Discriminant, dim: int, m: int, opts: dict) -> _Entry:
     """Cached projection NLP: ``min ‖(x - d)/ℓ‖²  s.t.  F([x; y_d]) / f_range = 0``.
 
     Parameters ``p = [d; y_d; 1/f_range; 1/ℓ]``.
@@ -154,10 +235,10 @@ def project_solver(F: ca.Function, Fc: ca.Function, dim: int, m: int, opts: dict
         d, upper = p[0:dim], p[dim:dim + m]
         inv_f, inv_l = p[dim + m], p[dim + m + 1]
         nlp = {"x": x, "p": p, "f": ca.sumsqr((x - d) * inv_l),
-               "g": Fc(ca.vertcat(x, upper)) * inv_f}
-        return _nlpsol("boundary_project", nlp, opts)
+               "g": D.columns(ca.vertcat(x, upper)) * inv_f}
+        return _nlpsol("boundary_project", nlp, opts, D.expand)
 
-    return _cached(_key("project", F, (dim, m), opts), F, build)
+    return _cached(_key("project", D, (dim, m), opts), D, build)
 
 
 def solve(entry: _Entry, args: dict, what: str) -> np.ndarray:

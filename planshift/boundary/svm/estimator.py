@@ -393,15 +393,26 @@ class BoundarySVM:
 
     # ---------------------------------------------------------------- casadi
     def casadi_expression(self, x):
-        """F as a CasADi expression of a symbol ``x`` (SX or MX, p x 1).
+        """F as a CasADi expression of a symbol ``x`` (SX or MX), one value per column.
+
+        The kernel is written as a few matrix operations over all support
+        vectors and all columns at once (``‖a‖² + ‖s‖² − 2 A s`` inside the
+        exponential of III.7, then ``cᵀ K + b``, III.12): an MX graph of this
+        has a handful of nodes whatever the number of support vectors, so a
+        solver built from it (:mod:`planshift.boundary.nlp`) costs the same
+        to build for 10 or 1,000 of them, and its derivatives are matrix
+        products too.  (The squared distance by expansion differs from
+        :meth:`decision_function`'s differences at round-off only: the scaled
+        features are O(1).)
 
         Parameters
         ----------
-        x : casadi.SX or casadi.MX column of length ``n_features_in_``
+        x : casadi.SX or casadi.MX of shape (p, N), p = ``n_features_in_``
+            N points, one per column (N = 1: a column symbol).
 
         Returns
         -------
-        scalar casadi expression of the same type.
+        casadi expression of the same type, shape (1, N).
 
         Raises
         ------
@@ -411,16 +422,17 @@ class BoundarySVM:
 
         self._check_fitted()
         p = self.n_features_in_
-        if x.shape != (p, 1):
-            raise InvalidInputError(f"x must be a {p}x1 CasADi symbol, got shape {x.shape}")
-        s = (x - ca.DM(self.scaler_.mean)) / ca.DM(self.scaler_.scale)
+        if x.shape[0] != p or x.shape[1] < 1:
+            raise InvalidInputError(f"x must be a {p}xN CasADi symbol, got shape {x.shape}")
+        n = x.shape[1]
+        s = (x - ca.repmat(ca.DM(self.scaler_.mean), 1, n)) / ca.repmat(ca.DM(self.scaler_.scale), 1, n)
         k = self._A.shape[0]
         if k == 0:
-            return self.intercept_ + 0 * s[0]
-        diff = ca.repmat(s.T, k, 1) - ca.DM(self._A)
-        sq = ca.sum2(diff * diff)
+            return self.intercept_ + 0 * s[0, :]
+        a2 = ca.DM(np.sum(self._A * self._A, axis=1))
+        sq = ca.repmat(a2, 1, n) + ca.repmat(ca.sum1(s * s), k, 1) - 2.0 * ca.mtimes(ca.DM(self._A), s)
         kern = ca.exp(-sq / (self.sigma_ * self.sigma_))
-        return ca.dot(ca.DM(self.dual_coef_), kern) + self.intercept_
+        return ca.mtimes(ca.DM(self.dual_coef_).T, kern) + self.intercept_
 
     def casadi_function(self, name: str = "F", symbolic: str = "SX"):
         """F as a ``casadi.Function`` x (p x 1) -> F(x) (1 x 1).
