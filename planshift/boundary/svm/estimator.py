@@ -429,8 +429,10 @@ class BoundarySVM:
         k = self._A.shape[0]
         if k == 0:
             return self.intercept_ + 0 * s[0, :]
-        a2 = ca.DM(np.sum(self._A * self._A, axis=1))
-        sq = ca.repmat(a2, 1, n) + ca.repmat(ca.sum1(s * s), k, 1) - 2.0 * ca.mtimes(ca.DM(self._A), s)
+        # ‖s - a_j‖² = ‖a_j‖² + ‖s‖² - 2 a_j·s for every j and column as ONE product
+        # [-2A | 1 | ‖a‖²] [s; ‖s‖²; 1]: a repmat of an MX row would be k nodes
+        B = ca.DM(np.hstack([-2.0 * self._A, np.ones((k, 1)), np.sum(self._A * self._A, axis=1)[:, None]]))
+        sq = ca.mtimes(B, ca.vertcat(s, ca.sum1(s * s), ca.DM.ones(1, n)))
         kern = ca.exp(-sq / (self.sigma_ * self.sigma_))
         return ca.mtimes(ca.DM(self.dual_coef_).T, kern) + self.intercept_
 
