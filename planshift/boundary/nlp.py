@@ -24,11 +24,11 @@ depends on what ``F`` is (:class:`Discriminant`):
   vector (``BoundarySVM.casadi_expression``), not expanded, and the curve
   NLP's Hessian of the Lagrangian is handed to IPOPT as the sum of the two
   energies' Hessians taken apart (``hess_lag``): ``E_ext`` couples only the
-  coordinates of one node, so CasADi's coloured AD needs ``dim`` sweeps for
-  it instead of one per variable (``E_int`` couples every node; its Hessian
+  coordinates of one node, so CasADi's coloured AD needs a few sweeps for
+  it where the sum's dense sparsity asks up to one per variable (``E_int`` couples every node; its Hessian
   is constant).  Building is then independent of the number of support
-  vectors (~0.01–0.05 s against 0.4–3 s expanded at 140–880), and each solve
-  no slower (bench/README.md, branch ``issue13l``).
+  vectors (~0.01 s a solver, against 0.4–3 s expanded at 140–880), and the
+  solves are faster too (bench/README.md, branch ``issue13l``).
 
 Solvers are cached by what they were built from (an opaque Function by its
 identity, a reference kept so the id cannot be recycled; an SVM by a digest of
