@@ -25,8 +25,8 @@ depends on what ``F`` is (:class:`Discriminant`):
   NLP's Hessian of the Lagrangian is handed to IPOPT as the sum of the two
   energies' Hessians taken apart (``hess_lag``): ``E_ext`` couples only the
   coordinates of one node, so CasADi's coloured AD needs a few sweeps for
-  it where the sum's dense sparsity asks up to one per variable (``E_int`` couples every node; its Hessian
-  is constant).  Building is then independent of the number of support
+  it where the sum's dense sparsity asks up to one per variable (``E_int``
+  couples every node; its Hessian is constant).  Building is then independent of the number of support
   vectors (~0.01 s a solver, against 0.4–3 s expanded at 140–880), and the
   solves are faster too (bench/README.md, branch ``issue13l``).
 
