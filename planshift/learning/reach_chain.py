@@ -233,13 +233,18 @@ def _eval_2j(wx, wy, t0: float, t1: float):
     Returns (fx, fy, ∂fx/∂θ0, ∂fx/∂θ1, ∂fy/∂θ0, ∂fy/∂θ1).
     """
     c0, s0, c1, s1 = math.cos(t0), math.sin(t0), math.cos(t1), math.sin(t1)
-    out = []
-    for w in (wx, wy):  # written out: a generator here cost more than the arithmetic
-        g1, g2 = w[1] + c0 * w[4] + s0 * w[7], w[2] + c0 * w[5] + s0 * w[8]
-        out += (w[0] + c0 * w[3] + s0 * w[6] + c1 * g1 + s1 * g2,
-                c0 * w[6] - s0 * w[3] + c1 * (c0 * w[7] - s0 * w[4]) + s1 * (c0 * w[8] - s0 * w[5]),
-                c1 * g2 - s1 * g1)
-    return out[0], out[3], out[1], out[2], out[4], out[5]
+    # the weights unpacked into locals once (36 tuple subscripts were a third of a call), then
+    # the same expressions, term for term, as before: the floats are the same bits
+    u0, u1, u2, u3, u4, u5, u6, u7, u8 = wx
+    v0, v1, v2, v3, v4, v5, v6, v7, v8 = wy
+    g1, g2 = u1 + c0 * u4 + s0 * u7, u2 + c0 * u5 + s0 * u8
+    h1, h2 = v1 + c0 * v4 + s0 * v7, v2 + c0 * v5 + s0 * v8
+    return (u0 + c0 * u3 + s0 * u6 + c1 * g1 + s1 * g2,
+            v0 + c0 * v3 + s0 * v6 + c1 * h1 + s1 * h2,
+            c0 * u6 - s0 * u3 + c1 * (c0 * u7 - s0 * u4) + s1 * (c0 * u8 - s0 * u5),
+            c1 * g2 - s1 * g1,
+            c0 * v6 - s0 * v3 + c1 * (c0 * v7 - s0 * v4) + s1 * (c0 * v8 - s0 * v5),
+            c1 * h2 - s1 * h1)
 
 
 def _gauss_newton_2j(wx, wy, P, th0, lo, hi, iterations):
@@ -250,10 +255,8 @@ def _gauss_newton_2j(wx, wy, P, th0, lo, hi, iterations):
     to rounding (the batch sums the basis through BLAS, in another order).
     """
     lo0, lo1, hi0, hi1 = float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
-    th = np.empty((len(P), 2))
-    r = np.empty(len(P))
-    still = np.zeros(len(P), bool)
-    for k, ((px, py), (t0, t1)) in enumerate(zip(P.tolist(), th0.tolist())):
+    th, r, still = [], [], []  # Python lists, made arrays once (an item assignment a point cost more)
+    for (px, py), (t0, t1) in zip(P.tolist(), th0.tolist()):
         fx, fy, a0, a1, b0, b1 = _eval_2j(wx, wy, t0, t1)
         for _ in range(iterations):
             ex, ey = px - fx, py - fy
@@ -275,10 +278,12 @@ def _gauss_newton_2j(wx, wy, P, th0, lo, hi, iterations):
             if not (moved and abs(ne - math.sqrt(ex * ex + ey * ey)) > 1e-9):
                 break
         else:
-            still[k] = True  # still improving after ``iterations``, as the batch path's ``active``
-        th[k] = t0, t1
-        r[k] = math.sqrt((px - fx) ** 2 + (py - fy) ** 2)
-    return th, r, still
+            still.append(len(r))  # still improving after ``iterations``, as the batch path's ``active``
+        th.append((t0, t1))
+        r.append(math.sqrt((px - fx) ** 2 + (py - fy) ** 2))
+    moving = np.zeros(len(r), bool)
+    moving[still] = True
+    return np.array(th, float).reshape(-1, 2), np.array(r, float), moving
 
 
 def _norms(e: np.ndarray) -> np.ndarray:
