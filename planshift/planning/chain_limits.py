@@ -86,11 +86,12 @@ def _check_rail(model, group: int, end: np.ndarray, *, pushing: int, slack: floa
                 f"{rail[0]}'s rail, which runs from {rail[1]:g} to {rail[2]:g}")
 
 
-def _past_data(cells: list, now: np.ndarray, goal: np.ndarray) -> bool:
-    """Does a 1-D ``goal`` lie past every observed value of its group in the direction from ``now``?"""
+def _past_data(cells: list, now: np.ndarray, goal: np.ndarray, points: np.ndarray | None = None) -> bool:
+    """Does a 1-D ``goal`` lie past every observed value of its group in the direction from ``now``?
+    ``points``: the cells' points concatenated, when the caller has them (the planner keeps them)."""
     if len(goal) != 1 or not cells:
         return False
-    pts = np.concatenate([p for _, p in cells])[:, 0]
+    pts = (np.concatenate([p for _, p in cells]) if points is None else points)[:, 0]
     if not len(pts):
         return False
     return bool(goal[0] > pts.max()) if goal[0] > now[0] else bool(goal[0] < pts.min())

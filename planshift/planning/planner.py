@@ -237,7 +237,8 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
             _check_stop(model, p, y[model.groups[p]], np.asarray(v["pusher_end"]), pushing=group)
     for p, end, slack in _pusher_ends(model, y, chain, goal):  # … nor past its rail's end
         _check_rail(model, p, end, pushing=group, slack=slack)
-    if best is not None and len(chain) > 1 and _past_data(cells, y[model.groups[group]], goal):
+    if best is not None and len(chain) > 1 and _past_data(cells, y[model.groups[group]], goal,
+                                                          _concatenated([p for _, p in cells])[0]):
         # inside an R-ball but past every observation the way the push goes: the ball reaches
         # R_r beyond the data, where the hand may no longer follow.  Refused only when neither the
         # planned push (through the mappings, which may be off) nor the rest of the push on from
@@ -278,13 +279,38 @@ def _nearest_in_cells(cells: list[np.ndarray], goal: np.ndarray) -> list[float]:
     """For each cell D_τ(g) (III.30), the distance from ``goal`` to its nearest point.
 
     One vectorised distance over all cells' points and a segmented minimum, instead of a norm per
-    cell (a transition sequence has dozens of cells; each row's norm is the same either way).
+    cell (a transition sequence has dozens of cells; each row's norm is the same either way).  The
+    cells' concatenation depends on the model only, so it is kept (:data:`_CELLS_CAT`) for the
+    cells it was made of; the norm is ``np.linalg.norm(·, axis=1)``'s own arithmetic without its
+    dispatch (~0.1 ms a plan, which all this cost, most of it for one cell of two points).
     """
     sizes = [len(pts) for pts in cells]
     if not cells or min(sizes) == 0:  # an empty cell: the plain minimum says what is wrong
         return [float(np.min(np.linalg.norm(pts - goal, axis=1))) for pts in cells]
-    d = np.linalg.norm(np.concatenate(cells) - goal, axis=1)
-    return [float(v) for v in np.minimum.reduceat(d, np.cumsum([0] + sizes[:-1]))]
+    cat, starts = _concatenated(cells)
+    d = cat - goal
+    d *= d
+    return np.minimum.reduceat(np.sqrt(np.add.reduce(d, axis=1)), starts).tolist()
+
+
+def _concatenated(cells: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(the cells' points in one array, each cell's first row in it), kept per tuple of the cells' ids.
+
+    The entry holds the cells themselves, so their ids are not reused while it is kept; the reach
+    database stores a grown cell as a new array (a new id), so a hit is the same data.
+    """
+    key = tuple(map(id, cells))
+    hit = _CELLS_CAT.get(key)
+    if hit is None:
+        if len(_CELLS_CAT) >= _CELLS_CAT_MAX:
+            _CELLS_CAT.clear()
+        hit = _CELLS_CAT[key] = (list(cells), np.concatenate(cells), np.cumsum([0] + [len(c) for c in cells[:-1]]))
+    return hit[1], hit[2]
+
+
+#: concatenated reach cells per tuple of the cells' ids (see :func:`_nearest_in_cells`)
+_CELLS_CAT: dict = {}
+_CELLS_CAT_MAX = 64
 
 
 def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing: int | None = None) -> None:
