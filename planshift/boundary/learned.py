@@ -16,7 +16,7 @@ from planshift.boundary.fit import boundary_from_arrays, boundary_stats, fit_bou
 from planshift.errors import PlanshiftError, SolverError
 from planshift.learning.reach import bin_centre, bin_label
 from planshift.boundary.svm.estimator import BoundarySVM
-from planshift.boundary.svm.kernel import kernel_expansion
+from planshift.boundary.svm.kernel import kernel_expansion_cols
 from planshift.mapping.adapters import GroupMap
 
 # push_normal's memo: entries per boundary (a map's refit changes the key, so old
@@ -61,7 +61,10 @@ class Boundary:
         svm = self.svm
         if not hasattr(svm, "_A"):  # not a fitted BoundarySVM: its own method says what is wrong
             return svm.decision_function(X)
-        return kernel_expansion(svm.scaler_.transform(X), svm._A, svm.dual_coef_, svm.sigma_, svm.intercept_)
+        cols = self.__dict__.get("_F_cols")
+        if cols is None or cols[0] is not svm._A:  # the expansion points by feature, kept per fit
+            cols = self._F_cols = (svm._A, np.ascontiguousarray(svm._A.T))
+        return kernel_expansion_cols(svm.scaler_.transform(X), cols[1], svm.dual_coef_, svm.sigma_, svm.intercept_)
 
     def gradF(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(self.svm.gradient(np.asarray(x, float)[None, :])[0], float)

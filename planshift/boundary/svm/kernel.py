@@ -129,6 +129,52 @@ def kernel_expansion(S: np.ndarray, A: np.ndarray, coef: np.ndarray, sigma: floa
     return out
 
 
+def kernel_expansion_cols(S: np.ndarray, A_cols: np.ndarray, coef: np.ndarray, sigma: float,
+                          intercept: float) -> np.ndarray:
+    """:func:`kernel_expansion` for a small query, with the expansion points given by feature.
+
+    The same operations on every term as :func:`squared_distances`' per-feature loop and
+    :func:`gaussian_kernel` (difference, square, the features added in order, scaled, exp, then
+    :func:`matvec`), so the values are :func:`kernel_expansion`'s bit for bit; but each feature's
+    column of the expansion points is contiguous (a strided column made each difference ~2x
+    dearer), and the ~8 calls of set-up, chunking and copying a call are gone: the planner's
+    via-point scans evaluate 9-41 rows a call (``Boundary.F_rows``), where those were a fifth
+    of the cost.  No chunking: meant for a few hundred rows at most.
+
+    Parameters
+    ----------
+    S : (m, p) array of (scaled) query points
+    A_cols : (p, k) C-contiguous array, the transposed (scaled) expansion points
+    coef : (k,) array
+    sigma : float
+    intercept : float
+
+    Returns
+    -------
+    (m,) array.
+
+    Examples
+    --------
+    >>> A = np.array([[0.0, 1.0], [2.0, 0.5]])
+    >>> bool(np.array_equal(kernel_expansion_cols(np.ones((3, 2)), np.ascontiguousarray(A.T), np.ones(2), 1.0, 0.5),
+    ...                     kernel_expansion(np.ones((3, 2)), A, np.ones(2), 1.0, 0.5)))
+    True
+    """
+    K = np.subtract.outer(S[:, 0], A_cols[0])
+    K *= K
+    if len(A_cols) > 1:
+        tmp = np.empty_like(K)
+        for j in range(1, len(A_cols)):
+            np.subtract.outer(S[:, j], A_cols[j], out=tmp)
+            tmp *= tmp
+            K += tmp
+    K *= -1.0 / (sigma * sigma)
+    np.exp(K, out=K)
+    out = matvec(K, coef)
+    out += intercept
+    return out
+
+
 def kernel_expansion_gradient(S: np.ndarray, A: np.ndarray, coef: np.ndarray,
                               sigma: float) -> np.ndarray:
     """Gradient of :func:`kernel_expansion` with respect to the scaled point s.
