@@ -34,7 +34,7 @@ from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
 from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
-from planshift.planning.projection import _projected
+from planshift.planning.projection import _projected, linspace
 from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_contacts, _follow_past_data,
                                              _moved, _past_data, _pusher_ends, _rail_of)
 from planshift.validation import finite_vector
@@ -441,7 +441,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         # push must be a place it has reached; among those, the face's middle
         # candidates from the middle out: the first one whose whole push the hand can follow
         # is the best; if none can, the one that misses least
-        lats = sorted(np.linspace(lo, hi, 9), key=lambda v: abs(v - c_l))
+        lats = sorted(linspace(lo, hi, 9), key=lambda v: abs(v - c_l))
         qs = [c_n * n_out + v * lat for v in lats]
         p0, info_reach, first = qs[0], 0.0, None
         if pushed_total is not None and b.pusher == 0:
@@ -536,24 +536,25 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
     path = hr.path_points(qs[0], qs[0] + shift, spacing=0.05)
     pts = path if also is None else np.vstack([path, np.atleast_2d(also)])
     out, near = hr.proven_outside(pts)  # one KD query (~60 µs a call here), which solve_many reuses
-    if not np.any(out[:len(path)]):
+    if not out[:len(path)].any():
         r = hr.solve_many(pts, nearest=near)[1]
-        if float(np.max(r[:len(path)])) <= HAND_TOL:
-            return qs[0], float(np.max(r[:len(path)])), None if also is None else r[len(path):]
+        worst = float(r[:len(path)].max())
+        if worst <= HAND_TOL:
+            return qs[0], worst, None if also is None else r[len(path):]
     end_pts, ends = np.array([q + shift for q in qs]), np.full(len(qs), np.inf)
     out, near = hr.proven_outside(end_pts)
     out[0] = True  # the middle's end is no candidate any more: solved, like those proven out, for the nearest miss
-    if not np.all(out):  # the paths' ends first: cheap, and the likeliest points of a path to fail
+    if not out.all():  # the paths' ends first: cheap, and the likeliest points of a path to fail
         ends[~out] = hr.solve_many(end_pts[~out], nearest=near[~out])[1]
     # the whole paths of the other candidates whose end is reachable, in order, each on its own: the
     # first the hand can follow is the answer, so the later ones are not solved (nor one proven out)
     for k in [k for k in range(1, len(qs)) if ends[k] <= HAND_TOL]:
         path = hr.path_points(qs[k], qs[k] + shift, spacing=0.05)
         out_k, near_k = hr.proven_outside(path)
-        miss = math.inf if np.any(out_k) else float(np.max(hr.solve_many(path, nearest=near_k)[1]))
+        miss = math.inf if out_k.any() else float(hr.solve_many(path, nearest=near_k)[1].max())
         if miss <= HAND_TOL:
             return qs[k], miss, None
     # no push passes: the nearest miss is reported, so every end's residual is needed
     ends[out] = hr.solve_many(end_pts[out], nearest=near[out])[1]
-    k = int(np.argmin(ends))
+    k = int(ends.argmin())
     return qs[k], float(ends[k]), None

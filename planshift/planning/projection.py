@@ -60,7 +60,7 @@ def _project(model, b, p0, y_pushed, n):
             # evaluations — the contact a via point starts from is usually close to F = 0
             mid = slice(_SCAN_POINTS // 2 - _SCAN_POINTS // 10, _SCAN_POINTS // 2 + _SCAN_POINTS // 10 + 1)
             f_mid = F(ts[mid])
-            if np.any(np.sign(f_mid[:-1]) * np.sign(f_mid[1:]) <= 0):
+            if (np.sign(f_mid[:-1]) * np.sign(f_mid[1:]) <= 0).any():
                 ts, f = ts[mid], f_mid
             else:  # the rest of the grid only: each row's F does not depend on the rows beside it
                 f = np.empty(_SCAN_POINTS)
@@ -70,14 +70,14 @@ def _project(model, b, p0, y_pushed, n):
         else:
             # halves only where a row costs enough: each call has a fixed cost (~15 numpy calls)
             f = _near_half_first(F, ts) if len(ts) * _n_terms(b) >= _HALVES_MIN_TERMS else F(ts)
-        at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)  # brackets [t_k, t_k+1] holding a root
+        at = (np.sign(f[:-1]) * np.sign(f[1:]) <= 0).nonzero()[0]  # brackets [t_k, t_k+1] holding a root
         if not len(at):
             raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
                               "along the push normal", solver="bracket", status="no_root")
         # the bracket nearest t = 0 (its distance to 0; 0 when it straddles it)
-        k = int(at[np.argmin(np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])))])
+        k = int(at[np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])).argmin()])
         if scan == 0:
-            ts = np.linspace(ts[k], ts[k + 1], _SCAN_POINTS)
+            ts = linspace(ts[k], ts[k + 1], _SCAN_POINTS)
     f0, f1 = float(f[k]), float(f[k + 1])
     t = ts[k] if f0 == f1 else ts[k] + (ts[k + 1] - ts[k]) * f0 / (f0 - f1)
     return p0 + float(t) * n
@@ -112,6 +112,20 @@ def _near_half_first(F, ts: np.ndarray) -> np.ndarray:
     else:  # straddles 0 (not on the first scan's grid): no near side
         return F(ts)
     f[near] = F(ts[near])
-    if not np.any(np.sign(f[:-1]) * np.sign(f[1:]) <= 0):
+    if not (np.sign(f[:-1]) * np.sign(f[1:]) <= 0).any():
         f[far] = F(ts[far])
     return f
+
+
+def linspace(start: float, stop: float, num: int) -> np.ndarray:
+    """``np.linspace(start, stop, num)`` for float scalars and num >= 2, bit for bit — numpy's own
+    arithmetic (the index times (stop − start)/(num − 1), plus start, the last set to stop) without its
+    ~20 µs of dispatch and dtype handling (the scans and the candidate search call it on every plan)."""
+    step = (stop - start) / (num - 1)
+    if step == 0 or not np.isfinite(step):  # numpy's own special cases (a denormal or zero step)
+        return np.linspace(start, stop, num)
+    y = np.arange(num, dtype=float)
+    y *= step
+    y += start
+    y[-1] = stop
+    return y
