@@ -120,3 +120,29 @@ def test_the_reach_cells_distances_follow_a_grown_cell():
     db.add(tau, g, 1, np.array([1.9, 2.0]))  # grows the cell (a new view of its buffer)
     got2, want2 = now()
     assert got2 == want2 and got2[0] < got[0]
+
+
+def test_the_kept_contact_offsets_are_computed_afresh_and_follow_new_contacts():
+    """_pusher_ends' contact offset per sign pattern is kept on the boundary for its contact arrays:
+    the same numbers as computed afresh, and a boundary given new contacts gets new ones."""
+    from planshift.planning.chain_limits import MIN_FACE, _contact_offset
+    from planshift.quantile import median, percentiles
+
+    rng = np.random.default_rng(16)
+    b = Boundary(lower=1, upper=2, pusher=1, pushed=2, pusher_cols=[0], pushed_cols=[1],
+                 svm=BoundarySVM(), f_range=1.0, bin_width=0.1)
+
+    def fresh(way):
+        off = b.contact_x[:, 1] - b.contact_x[:, 0]
+        o = off[np.all(np.sign(b.contact_dv) == way, axis=1)]
+        if len(o) < MIN_FACE:
+            return None
+        p90, p10 = percentiles(o, (90, 10))
+        return median(o), float(p90 - p10)
+
+    for trial in range(3):
+        y_prev = rng.normal(size=(60, 2))
+        b.set_contacts(y_prev, y_prev + rng.normal(0, 0.01, (60, 2)) + [0.0, 0.2 * (trial - 1)])
+        for way in (np.array([1.0]), np.array([-1.0])):
+            for _ in range(2):  # the second call is the kept one
+                assert _contact_offset(b, way) == fresh(way)

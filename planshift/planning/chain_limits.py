@@ -54,17 +54,38 @@ def _pusher_ends(model, y, chain, goal):
         b = model.boundary_between(pusher, pushed)
         if b is None or b.contact_x is None or not len(b.contact_x) or len(b.pusher_cols) != 1 or len(end) != 1:
             break
+        way = np.sign(end - y[b.pushed_cols])
+        offset = _contact_offset(b, way)
+        if offset is None:
+            break
+        end = end - offset[0]
+        out.append((pusher, end.copy(), offset[1]))
+    return out
+
+
+def _contact_offset(b, way: np.ndarray):
+    """(median, 10-90 % spread) of pushed − pusher over ``b``'s contacts that pushed the way of the
+    signs ``way`` (all zero: every contact), or None with fewer than MIN_FACE of them.
+
+    It depends on the model only, so it is kept on ``b`` per sign pattern (like the planner's face
+    cache), for the contact arrays it was computed from: a refit replaces them, and with them the
+    entry.  The numbers are the same as computed afresh (~0.2 ms a plan through a chain of objects).
+    """
+    key = tuple(float(v) for v in way)
+    cache = b.__dict__.get("_offsets")
+    if cache is None or cache[0] is not b.contact_x or cache[1] is not b.contact_dv:
+        cache = b._offsets = (b.contact_x, b.contact_dv, {})
+    if key not in cache[2]:
         k = len(b.pusher_cols)
         off = b.contact_x[:, k:k + 1] - b.contact_x[:, :k]
-        way = np.sign(end - y[b.pushed_cols])
         match = np.all(np.sign(b.contact_dv) == way, axis=1) if np.any(way) else np.ones(len(off), bool)
         if np.count_nonzero(match) < MIN_FACE:
-            break
-        o = off[match, 0]
-        end = end - median(o)
-        p90, p10 = percentiles(o, (90, 10))
-        out.append((pusher, end.copy(), float(np.subtract(p90, p10))))
-    return out
+            cache[2][key] = None
+        else:
+            o = off[match, 0]
+            p90, p10 = percentiles(o, (90, 10))
+            cache[2][key] = (median(o), float(np.subtract(p90, p10)))
+    return cache[2][key]
 
 
 def _check_rail(model, group: int, end: np.ndarray, *, pushing: int, slack: float = 0.0) -> None:
