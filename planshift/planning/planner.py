@@ -34,7 +34,7 @@ from planshift.planning.approach import contact_quality
 from planshift.errors import InvalidInputError, SolverError, UnreachableTargetError
 from planshift.learning.reach import bin_label
 from planshift.learning.reach_chain import HAND_TOL, hand_reach, inside_object
-from planshift.planning.projection import _projected
+from planshift.planning.projection import _projected, linspace
 from planshift.planning.chain_limits import (MIN_FACE, STOP_TOL, _check_rail, _follow_contacts, _follow_past_data,
                                              _moved, _past_data, _pusher_ends, _rail_of)
 from planshift.validation import finite_vector
@@ -237,7 +237,8 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
             _check_stop(model, p, y[model.groups[p]], np.asarray(v["pusher_end"]), pushing=group)
     for p, end, slack in _pusher_ends(model, y, chain, goal):  # … nor past its rail's end
         _check_rail(model, p, end, pushing=group, slack=slack)
-    if best is not None and len(chain) > 1 and _past_data(cells, y[model.groups[group]], goal):
+    if best is not None and len(chain) > 1 and _past_data(cells, y[model.groups[group]], goal,
+                                                          _concatenated([p for _, p in cells])[0]):
         # inside an R-ball but past every observation the way the push goes: the ball reaches
         # R_r beyond the data, where the hand may no longer follow.  Refused only when neither the
         # planned push (through the mappings, which may be off) nor the rest of the push on from
@@ -278,13 +279,38 @@ def _nearest_in_cells(cells: list[np.ndarray], goal: np.ndarray) -> list[float]:
     """For each cell D_τ(g) (III.30), the distance from ``goal`` to its nearest point.
 
     One vectorised distance over all cells' points and a segmented minimum, instead of a norm per
-    cell (a transition sequence has dozens of cells; each row's norm is the same either way).
+    cell (a transition sequence has dozens of cells; each row's norm is the same either way).  The
+    cells' concatenation depends on the model only, so it is kept (:data:`_CELLS_CAT`) for the
+    cells it was made of; the norm is ``np.linalg.norm(·, axis=1)``'s own arithmetic without its
+    dispatch (~0.1 ms a plan, which all this cost, most of it for one cell of two points).
     """
     sizes = [len(pts) for pts in cells]
     if not cells or min(sizes) == 0:  # an empty cell: the plain minimum says what is wrong
         return [float(np.min(np.linalg.norm(pts - goal, axis=1))) for pts in cells]
-    d = np.linalg.norm(np.concatenate(cells) - goal, axis=1)
-    return [float(v) for v in np.minimum.reduceat(d, np.cumsum([0] + sizes[:-1]))]
+    cat, starts = _concatenated(cells)
+    d = cat - goal
+    d *= d
+    return np.minimum.reduceat(np.sqrt(np.add.reduce(d, axis=1)), starts).tolist()
+
+
+def _concatenated(cells: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(the cells' points in one array, each cell's first row in it), kept per tuple of the cells' ids.
+
+    The entry holds the cells themselves, so their ids are not reused while it is kept; the reach
+    database stores a grown cell as a new array (a new id), so a hit is the same data.
+    """
+    key = tuple(map(id, cells))
+    hit = _CELLS_CAT.get(key)
+    if hit is None:
+        if len(_CELLS_CAT) >= _CELLS_CAT_MAX:
+            _CELLS_CAT.clear()
+        hit = _CELLS_CAT[key] = (list(cells), np.concatenate(cells), np.cumsum([0] + [len(c) for c in cells[:-1]]))
+    return hit[1], hit[2]
+
+
+#: concatenated reach cells per tuple of the cells' ids (see :func:`_nearest_in_cells`)
+_CELLS_CAT: dict = {}
+_CELLS_CAT_MAX = 64
 
 
 def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing: int | None = None) -> None:
@@ -415,7 +441,7 @@ def via_point(model, b, y, s_label: str, pusher_now: np.ndarray, want: np.ndarra
         # push must be a place it has reached; among those, the face's middle
         # candidates from the middle out: the first one whose whole push the hand can follow
         # is the best; if none can, the one that misses least
-        lats = sorted(np.linspace(lo, hi, 9), key=lambda v: abs(v - c_l))
+        lats = sorted(linspace(lo, hi, 9), key=lambda v: abs(v - c_l))
         qs = [c_n * n_out + v * lat for v in lats]
         p0, info_reach, first = qs[0], 0.0, None
         if pushed_total is not None and b.pusher == 0:
@@ -510,24 +536,25 @@ def _followable(hr, qs: list, shift: np.ndarray, also=None) -> tuple[np.ndarray,
     path = hr.path_points(qs[0], qs[0] + shift, spacing=0.05)
     pts = path if also is None else np.vstack([path, np.atleast_2d(also)])
     out, near = hr.proven_outside(pts)  # one KD query (~60 µs a call here), which solve_many reuses
-    if not np.any(out[:len(path)]):
+    if not out[:len(path)].any():
         r = hr.solve_many(pts, nearest=near)[1]
-        if float(np.max(r[:len(path)])) <= HAND_TOL:
-            return qs[0], float(np.max(r[:len(path)])), None if also is None else r[len(path):]
+        worst = float(r[:len(path)].max())
+        if worst <= HAND_TOL:
+            return qs[0], worst, None if also is None else r[len(path):]
     end_pts, ends = np.array([q + shift for q in qs]), np.full(len(qs), np.inf)
     out, near = hr.proven_outside(end_pts)
     out[0] = True  # the middle's end is no candidate any more: solved, like those proven out, for the nearest miss
-    if not np.all(out):  # the paths' ends first: cheap, and the likeliest points of a path to fail
+    if not out.all():  # the paths' ends first: cheap, and the likeliest points of a path to fail
         ends[~out] = hr.solve_many(end_pts[~out], nearest=near[~out])[1]
     # the whole paths of the other candidates whose end is reachable, in order, each on its own: the
     # first the hand can follow is the answer, so the later ones are not solved (nor one proven out)
     for k in [k for k in range(1, len(qs)) if ends[k] <= HAND_TOL]:
         path = hr.path_points(qs[k], qs[k] + shift, spacing=0.05)
         out_k, near_k = hr.proven_outside(path)
-        miss = math.inf if np.any(out_k) else float(np.max(hr.solve_many(path, nearest=near_k)[1]))
+        miss = math.inf if out_k.any() else float(hr.solve_many(path, nearest=near_k)[1].max())
         if miss <= HAND_TOL:
             return qs[k], miss, None
     # no push passes: the nearest miss is reported, so every end's residual is needed
     ends[out] = hr.solve_many(end_pts[out], nearest=near[out])[1]
-    k = int(np.argmin(ends))
+    k = int(ends.argmin())
     return qs[k], float(ends[k]), None
