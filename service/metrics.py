@@ -148,6 +148,8 @@ class RequestMiddleware:
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
         self.histogram = get().request_duration
+        # (method, route, status) -> the histogram's child: labels() validates and locks on every call
+        self._children: dict[tuple[str, str, str], Any] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -173,7 +175,11 @@ class RequestMiddleware:
             elapsed = time.perf_counter() - start
             route = scope.get("route")
             template = getattr(route, "path", None) or "<unmatched>"
-            self.histogram.labels(scope["method"], template, str(status[0])).observe(elapsed)
+            key = (scope["method"], template, str(status[0]))
+            child = self._children.get(key)
+            if child is None:  # a bounded set: route templates (or <unmatched>) x methods x statuses
+                child = self._children[key] = self.histogram.labels(*key)
+            child.observe(elapsed)
             polled = scope["method"] in ("GET", "HEAD") and status[0] < 400 and template in POLLED_ROUTES
             access_log.log(
                 logging.DEBUG if polled else logging.INFO,
