@@ -184,7 +184,7 @@ class SQLiteBusy(Exception):
 
 
 def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], values: dict[str, Any],
-                    *, wait: bool = True) -> bool:
+                    *, wait: bool = True, held: Any = None) -> bool:
     """Run one compiled write (:func:`sqlite_statement`) as a redoable transaction; True if it returned a row.
 
     What ``Store._tx(redoable=True)`` does -- BEGIN IMMEDIATE, ``synchronous=NORMAL`` (set only when the
@@ -198,29 +198,32 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
     ``wait=False``: :class:`SQLiteBusy` at once, instead of the busy timeout's wait, when another
     connection holds the write lock (for the event loop's thread: ``service.work``).  The commit keeps
     SQLite's auto-checkpoint either way; :class:`WalCheckpointer` runs ahead of it in a thread.
+
+    ``held``: a connection taken from the pool for the caller alone, already set up for ``wait=False``
+    by :func:`hold_for_writes_now` (:class:`service.walhold.WalHolder`'s), used instead of one from the pool: the
+    checkout and return, and setting ``busy_timeout`` to 0 and back, were ~0.12 of this call's ~0.28 ms.
     """
     sql, constants = statement
     params = {**constants, **values}
-    fairy = engine.raw_connection()  # from the pool; the connect event's PRAGMAs ran when it was opened
+    fairy = held if held is not None else engine.raw_connection()  # a pooled one: the connect event's PRAGMAs ran
     try:
         conn = fairy.driver_connection
         begun = False
         try:
-            if fairy.info.get("planshift_sync") != "NORMAL":
-                conn.execute("PRAGMA synchronous=NORMAL")
-                fairy.info["planshift_sync"] = "NORMAL"
-            if wait:
-                conn.execute("BEGIN IMMEDIATE")
+            if held is not None:
+                _begin_now(conn)  # NORMAL and no busy wait already (hold_for_writes_now)
             else:
-                conn.execute("PRAGMA busy_timeout=0")
-                try:
+                if fairy.info.get("planshift_sync") != "NORMAL":
+                    conn.execute("PRAGMA synchronous=NORMAL")
+                    fairy.info["planshift_sync"] = "NORMAL"
+                if wait:
                     conn.execute("BEGIN IMMEDIATE")
-                except sqlite3.OperationalError as exc:
-                    if exc.sqlite_errorcode & 0xFF == sqlite3.SQLITE_BUSY:
-                        raise SQLiteBusy() from None
-                    raise
-                finally:
-                    conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+                else:
+                    conn.execute("PRAGMA busy_timeout=0")
+                    try:
+                        _begin_now(conn)
+                    finally:
+                        conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
             begun = True
             returned = conn.execute(sql, params).fetchone() is not None
             conn.execute("COMMIT")
@@ -233,7 +236,28 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
                     fairy.invalidate()  # not usable for the next transaction: the pool opens another
             raise sa.exc.DBAPIError.instance(sql, params, exc, sqlite3.Error, dialect=engine.dialect) from exc
     finally:
-        fairy.close()  # back to the pool (its reset-on-return rollback is a no-op outside a transaction)
+        if held is None:
+            fairy.close()  # back to the pool (its reset-on-return rollback is a no-op outside a transaction)
+
+
+def _begin_now(conn: sqlite3.Connection) -> None:
+    """BEGIN IMMEDIATE on a connection whose busy timeout is 0: :class:`SQLiteBusy` if another has the lock."""
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+    except sqlite3.OperationalError as exc:
+        if exc.sqlite_errorcode & 0xFF == sqlite3.SQLITE_BUSY:
+            raise SQLiteBusy() from None
+        raise
+
+
+def hold_for_writes_now(fairy: Any, hold: bool = True) -> None:
+    """Set up a pooled connection taken out for :func:`sqlite_redoable`'s ``held`` (``synchronous=NORMAL``,
+    no busy wait), or (``hold=False``) set it back as the pool's other connections are, before it goes
+    back to the pool."""
+    conn = fairy.driver_connection
+    conn.execute(f"PRAGMA busy_timeout={0 if hold else SQLITE_BUSY_TIMEOUT_MS}")
+    conn.execute(f"PRAGMA synchronous={'NORMAL' if hold else 'FULL'}")
+    fairy.info["planshift_sync"] = "NORMAL" if hold else "FULL"
 
 
 class WalCheckpointer:

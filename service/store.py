@@ -39,6 +39,8 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection, Engine
 
 from service import db
+from service.walhold import WalHolder
+from service.jsontext import dumps, fast_dumps, finite_json, loads  # noqa: F401 - st.dumps, st.finite_json
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 MODEL_STATES = ("learning", "ready", "failed", "cancelled", "corrupt")
@@ -117,27 +119,6 @@ def new_id(prefix: str) -> str:
     return f"{prefix}_{secrets.token_hex(12)}"
 
 
-def dumps(obj: Any) -> str:
-    """Strict JSON: refuses NaN/inf rather than writing invalid JSON."""
-    return json.dumps(obj, allow_nan=False, separators=(",", ":"), sort_keys=True)
-
-
-def finite_json(obj: Any) -> Any:
-    """``obj`` with every non-finite float replaced by ``None`` and tuples made lists.
-
-    The library may report NaN (say, a statistic over an empty set); JSON has no NaN.
-    """
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
-    if hasattr(obj, "tolist"):  # numpy arrays and scalars
-        return finite_json(obj.tolist())
-    return obj
-
-
 M, J, P, S, A = db.models, db.jobs, db.plans, db.plan_states, db.artifacts
 _INHERITED: list[Any] = []  # a forked child's copies of its parent's idle connections (Store.forget_after_fork)
 
@@ -158,7 +139,7 @@ class Store:
         self.url = db.normalise_url(url) if url else db.default_url(self.data_dir)
         self.sqlite = db.is_sqlite(self.url)
         self._engine: Engine | None = None
-        self._holder: Any = None  # SQLite: the idle connection that keeps the WAL (see _hold_wal)
+        self._wal = WalHolder()  # SQLite: the idle connection that keeps the WAL and writes the loop's plan rows
         self.recovered: dict[str, int] = {}
         self.revision = ""
 
@@ -189,32 +170,13 @@ class Store:
             self._engine = None
 
     def _hold_wal(self) -> None:
-        """SQLite: keep one idle connection open for as long as the store is open.
-
-        Closing the *last* connection to a WAL database checkpoints the WAL into the database, fsyncs it
-        and deletes the WAL — which the next write creates again: ~10 ms of a plan request (issue 13),
-        whenever the pool (:func:`service.db.make_engine`) held no idle connection.  With this one
-        open, the WAL is checkpointed as it fills, as SQLite intends.  A write refused for want of
-        space lets go of it and of the pool's (:meth:`_tx`), so that the space the failed write took in
-        the WAL is given back.
-        """
-        if self.sqlite and self._holder is None and self._engine is not None:
-            self._holder = self._engine.raw_connection()  # the connect event's PRAGMAs; no transaction
-            # what the WAL holds now goes into the database file while there is room for it: a
-            # checkpoint can only give the WAL's space back if the file it copies into can grow
-            try:
-                self._holder.cursor().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
-            except Exception:  # noqa: BLE001 - busy or short of space: SQLite checkpoints later itself
-                pass
+        """SQLite: keep one idle connection open for as long as the store is open (:class:`service.walhold.WalHolder`)."""
+        if self.sqlite and self._engine is not None:
+            self._wal.hold(self._engine)
 
     def _release_wal(self) -> None:
         """Close the idle connection: the last connection's close then checkpoints and deletes the WAL."""
-        holder, self._holder = self._holder, None
-        if holder is not None:
-            try:
-                holder.close()
-            except Exception:  # noqa: BLE001 - closing frees what it can; nothing to report
-                pass
+        self._wal.release()
 
     @property
     def engine(self) -> Engine:
@@ -252,7 +214,7 @@ class Store:
                 self._engine.dispose()
 
     def _write_went_through(self) -> None:
-        if self._holder is None:
+        if self._wal.conn is None:
             self._hold_wal()  # a write went through again (after a full disk)
 
     @contextmanager
@@ -262,9 +224,9 @@ class Store:
 
     def forget_after_fork(self) -> None:
         """In a forked child: drop the parent's pooled connections without closing them (they are the parent's)."""
-        if self._holder is not None:
-            _INHERITED.append(self._holder)  # the parent's: never closed (nor checkpointed) from here
-            self._holder = None
+        inherited = self._wal.forget()
+        if inherited is not None:
+            _INHERITED.append(inherited)  # the parent's: never closed (nor checkpointed) from here
         if self._engine is not None:
             self._engine.dispose(close=False)
             self._engine = None
@@ -456,17 +418,16 @@ class Store:
         ``wait=False`` (SQLite): :class:`service.db.SQLiteBusy` instead of waiting for another writer.
         """
         plan_id = new_id("pln")
-        try:  # the library's plan is JSON already, as a rule: finite_json's walk only when it is not (the
-            plan_text = dumps(plan)  # same text then, but for the order of non-string keys, which JSON has not)
-        except (TypeError, ValueError):  # a numpy value, or NaN/inf
-            plan_text = dumps(finite_json(plan))
-        request_text, now = dumps(request), time.time()
+        # orjson: what dumps(finite_json(...)) wrote, ~10x faster, and read back the same (service.jsontext)
+        plan_text, request_text, now = fast_dumps(plan).decode(), fast_dumps(request).decode(), time.time()
         values = {"id": plan_id, "model_id": model_id, "request": request_text, "plan": plan_text,
                   "created_at": now, "ready_id": model_id, "ready_sha": sha256}
         if self.sqlite:
             # the same statement, straight on a pooled connection's sqlite3 handle (service.db.sqlite_redoable)
             try:
-                inserted = db.sqlite_redoable(self.engine, _PLAN_INSERT_SQLITE[sha256 is not None], values, wait=wait)
+                statement = _PLAN_INSERT_SQLITE[sha256 is not None]
+                inserted = db.sqlite_redoable(self.engine, statement, values) if wait else \
+                    self._wal.write_now(self.engine, statement, values)
             except db.SQLiteBusy:
                 raise
             except Exception as exc:
@@ -480,7 +441,7 @@ class Store:
                 inserted = c.execute(_PLAN_INSERT[sha256 is not None], values).first() is not None
         if not inserted:
             raise ConflictError(f"model {model_id} is no longer ready")
-        return PlanRow(id=plan_id, model_id=model_id, request=json.loads(request_text), plan=json.loads(plan_text),
+        return PlanRow(id=plan_id, model_id=model_id, request=loads(request_text), plan=loads(plan_text),
                        created_at=now)
 
     def warm_up(self) -> None:
@@ -508,8 +469,8 @@ class Store:
         if r is None:
             raise NotFoundError(f"no plan with id {plan_id!r}")
         d = dict(r._mapping)
-        d["request"] = json.loads(d["request"])
-        d["plan"] = json.loads(d["plan"])
+        d["request"] = loads(d["request"])
+        d["plan"] = loads(d["plan"])
         return PlanRow(**d)
 
     def get_plan_state(self, plan_id: str) -> tuple[int, dict[str, Any] | None]:

@@ -152,8 +152,8 @@ def test_inline_commits_are_checkpointed_in_a_thread_and_the_wal_stays_bounded(t
             time.sleep(0.05)
         assert s.checkpointer.done >= 2
         # ~3 WAL frames a plan row: 1,500 of them would be ~4,500 frames without a checkpoint
-        frame = 24 + s._holder.cursor().execute("PRAGMA page_size").fetchone()[0]
-        pages = s._holder.cursor().execute("PRAGMA wal_autocheckpoint").fetchone()[0]
+        frame = 24 + s._wal.conn.cursor().execute("PRAGMA page_size").fetchone()[0]
+        pages = s._wal.conn.cursor().execute("PRAGMA wal_autocheckpoint").fetchone()[0]
         assert os.path.getsize(tmp_path / "d" / "planshift.sqlite3-wal") <= 2 * pages * frame
     finally:
         s.close()

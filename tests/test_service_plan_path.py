@@ -14,6 +14,8 @@ every connection taken from the pool.
 from __future__ import annotations
 
 import os
+import threading
+import time
 
 import pytest
 import sqlalchemy as sa
@@ -152,3 +154,57 @@ def _fill(mnt, leave: int):
                 break
             left -= min(left, 1 << 16)
     return filler
+
+
+def test_the_plan_response_is_the_document_its_response_model_made(served, state):
+    """The route writes the plan's response with orjson from the stored row (service.routers.plans.document):
+    the same document, field for field and in the same order, that ``PlanPublic(...).model_dump_json()``
+    made before, and one the response model validates -- on a plan as planned and on one read back."""
+    import json
+
+    from service.routers.plans import document
+    from service.schemas import PlanPublic
+
+    core, rows, _ = served
+    obs, joints = state
+    for target in (TARGET, {"2": 1}):  # Task 1; and a target given as an integer (the response has floats)
+        made = core.create_plan(rows[0].id, obs, joints, target)
+        for row in (made, core.store.get_plan(made.id)):
+            p = row.plan
+            before = PlanPublic(id=row.id, model_id=row.model_id, feasible=bool(p.get("feasible", True)),
+                                mode_sequence=list(p.get("mode_sequence") or []),
+                                via_points=list(p.get("via_points") or []), plan=p, target=row.request["target"],
+                                created_at=row.created_at, step_url=f"/v1/plans/{row.id}/step")
+            body = document(row, 201).body
+            assert list(json.loads(body)) == list(PlanPublic.model_fields)
+            assert json.loads(body) == json.loads(before.model_dump_json(by_alias=True))
+            assert {type(v) for v in json.loads(body)["target"].values()} == {float}  # as the model writes them
+            assert PlanPublic.model_validate_json(body) == before
+
+
+def test_the_event_loops_plan_rows_are_written_on_the_held_connection(tmp_path):
+    """``wait=False`` (the event loop's writes) goes to the connection the store holds open for the WAL,
+    set up once for it (no busy wait, NORMAL), not to one checked out of the pool; with that connection
+    another thread's, to the pool as before; and released, it goes back to the pool as the pool's others are
+    (a busy timeout again: a pool thread's write must wait for the lock, not fail at once)."""
+    s = st.Store(tmp_path / "d").open()
+    try:
+        row = _stored_model(s, b"a model's bytes")
+        checkouts = []  # by this thread (the checkpoint thread takes its own: service.db.WalCheckpointer)
+        me = threading.get_ident()
+        sa.event.listen(s.engine, "checkout", lambda *_: threading.get_ident() == me and checkouts.append(1))
+        made = s.create_plan(model_id=row.id, request={"target": {"0": 1.0}}, plan={"feasible": True}, wait=False)
+        assert checkouts == [] and s.get_plan(made.id) == made
+        checkouts.clear()
+        held = s._wal.conn.driver_connection
+        assert held.execute("PRAGMA busy_timeout").fetchone()[0] == 0
+        while s.checkpointer.running:  # the checkpoint thread the first commit started holds the write lock
+            time.sleep(0.01)
+        with s._wal._lock:  # another thread on it: a pooled connection writes the row
+            s.create_plan(model_id=row.id, request={"target": {"0": 1.0}}, plan={"feasible": True}, wait=False)
+        assert len(checkouts) == 1 and len(s.snapshot()["tables"]["plans"]) == 2
+        s._release_wal()
+        assert held.execute("PRAGMA busy_timeout").fetchone()[0] == db.SQLITE_BUSY_TIMEOUT_MS
+        assert held.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL, as the pool's connections
+    finally:
+        s.close()

@@ -228,3 +228,21 @@ def test_strict_json_refuses_nan():
     with pytest.raises(ValueError):
         st.dumps({"x": float("inf")})
     assert st.finite_json({"a": (1.0, float("-inf"))}) == {"a": [1.0, None]}
+
+
+def test_the_plan_rows_fast_json_is_what_strict_json_of_finite_json_wrote():
+    """The plan row's and its response's JSON (orjson, service.jsontext.fast_dumps) reads back as
+    ``dumps(finite_json(...))`` did: NaN and inf null, tuples and numpy values arrays and numbers,
+    non-string keys strings, keys sorted."""
+    import json
+
+    import numpy as np
+
+    from service import jsontext
+
+    for obj in ({"b": [1.5, float("nan")], "a": (1, float("-inf"))},
+                {"x": np.array([[1.0, np.nan], [2.0, 3.0]]), "n": np.float64(0.25), "k": np.int64(7)},
+                {3: {"z": True, 1: None}, "s": "é"}):
+        text = jsontext.fast_dumps(obj).decode()
+        assert json.loads(text) == json.loads(st.dumps(st.finite_json(obj)))
+        assert list(json.loads(text)) == sorted(json.loads(text))
