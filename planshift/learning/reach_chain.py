@@ -29,6 +29,8 @@ import math
 
 import numpy as np
 
+from planshift.planning.projection import linspace
+
 #: residual of the kinematic inverse below which a hand point counts as reachable
 HAND_TOL = 5e-3
 _GRID_POINTS = 40_000  # size of the joint-range sample that seeds the inverse
@@ -186,12 +188,8 @@ class HandReach:
         """Points along the segment a → b (a push keeps the hand on it)."""
         a, b = np.asarray(a, float), np.asarray(b, float)
         n = max(2, int(np.ceil(np.linalg.norm(b - a) / spacing)) + 1)
-        # np.linspace(0.0, 1.0, n)'s arithmetic (index × 1/(n − 1), + 0.0, the last 1.0), bit for bit,
-        # without its dispatch (every plan's reach check makes a path)
-        s = np.arange(n, dtype=float)
-        s *= 1.0 / (n - 1)
-        s[-1] = 1.0
-        return a + s[:, None] * (b - a)
+        # np.linspace's numbers without its dispatch (every plan's reach check makes a path)
+        return a + linspace(0.0, 1.0, n)[:, None] * (b - a)
 
     def path_residual(self, a, b, spacing: float = 0.03) -> float:
         """The largest residual along the segment a → b."""
