@@ -275,6 +275,25 @@ def test_solver_not_reaching_tolerance_raises_with_osqp_status():
     assert "III.9" in str(info.value)
 
 
+def test_an_osqp_workspace_is_factorised_once_at_the_requested_rho():
+    """Issue 13: osqp-python's setup(..., rho=r) factorises at r and then again in update_rho(r);
+    the dual's workspace is set up at r with no update (OSQP's update_time stays 0), and its answer
+    is the one a workspace set up at the default rho and moved to r gives."""
+    from planshift.boundary.svm.kernel import FeatureScaler, gaussian_kernel
+    from planshift.boundary.svm.qp import _osqp_workspace, _run, lsvm_hessian
+    X, d = paper_like_boundary_data(120, seed=2)
+    S = FeatureScaler.fit(X, "isotropic").transform(X)
+    Q = lsvm_hessian(gaussian_kernel(S, S, 1.0), d, np.ones(len(d)), 100.0)
+    settings = {"rho": 0.37, "verbose": False, "scaling": 0, "eps_abs": 1e-6, "eps_rel": 1e-6}
+    solver = _osqp_workspace(Q, settings)
+    assert solver.settings.rho == 0.37 and solver._solver.info.update_time == 0.0
+    assert settings["rho"] == 0.37  # the caller's settings are not consumed
+    moved = _osqp_workspace(Q, {k: v for k, v in settings.items() if k != "rho"})
+    moved.update_settings(rho=0.37)
+    assert moved._solver.info.update_time > 0.0  # what the set-up no longer pays
+    assert np.array_equal(_run(solver)[1], _run(moved)[1])
+
+
 def test_hard_dual_gets_a_certified_osqp_fallback_not_an_error():
     """Issue 13: ADMM out of iterations on an ill-conditioned dual (nu = 1000, mode-j weight 20)
     is no error when OSQP's restart (Ruiz scaling, fresh rho, warm start) certifies the answer."""

@@ -214,10 +214,32 @@ def _kkt(Q: np.ndarray, w_raw: np.ndarray) -> tuple[np.ndarray, dict]:
     return w, res
 
 
+class _Workspace(osqp.OSQP):
+    """``osqp.OSQP`` whose set-up factorises the KKT matrix once, at the requested rho.
+
+    osqp-python 1.x's ``setup(..., rho=r)`` puts r in the settings its first
+    factorisation uses and then calls ``update_rho(r)``, which factorises the same
+    matrix again: on a dense 980-point dual of the 4x paper learn, 0.7 of 3.1 s
+    (2.3 s of the 4x learn's 38).  Here rho reaches the settings only, while the
+    C solver does not exist yet, so ``setup`` sees no ``rho`` keyword and makes
+    no second call.
+    """
+
+    def __init__(self, rho: float | None):
+        super().__init__()
+        self._setup_rho = rho
+
+    def update_settings(self, **kwargs):
+        if self._solver is None and self._setup_rho is not None:
+            kwargs.setdefault("rho", self._setup_rho)
+        return super().update_settings(**kwargs)
+
+
 def _osqp_workspace(Q: np.ndarray, settings: dict) -> osqp.OSQP:
     """An OSQP workspace for min 1/2 w^T Q w - e^T w, w >= 0 (one factorisation)."""
     m = Q.shape[0]
-    solver = osqp.OSQP()
+    settings = dict(settings)
+    solver = _Workspace(settings.pop("rho", None))
     try:
         solver.setup(dense_triu_csc(Q), np.full(m, -1.0), sp.identity(m, format="csc"),
                      np.zeros(m), np.full(m, np.inf), **settings)
