@@ -117,35 +117,73 @@ def test_the_candidate_search_solves_no_point_the_sample_proves_outside():
     assert np.any(hr.proven_outside(np.array([q + 0.3 * radial for q in cases["none passes"][0]]))[0])
 
 
-def test_the_fine_scan_evaluating_the_near_half_first_picks_the_full_scans_bracket():
-    """Random F on fine grids left and right of t = 0 with 0-3 sign changes anywhere: the bracket
-    nearest 0 (and F at its ends) is the one the whole grid's evaluation gives, and the far half is
-    evaluated only when the near half holds no sign change."""
-    from planshift.planning.projection import _near_half_first
+def _nearest(ts, f):
+    """The reference: the bracket nearest 0 of F evaluated on the whole grid (None: no sign change)."""
+    at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)
+    if not len(at):
+        return None
+    return int(at[np.argmin(np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])))])
 
-    def nearest(ts, f):
-        at = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) <= 0)
-        if not len(at):
-            return None
-        return int(at[np.argmin(np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])))])
+
+def _random_f(rng, lo, hi, trial):
+    """F with 0-3 roots anywhere in [lo, hi], or 1-2 near one end (where a secant of the ends is far off)."""
+    n_roots = int(rng.integers(0, 4))
+    roots = rng.uniform(lo, hi, n_roots) if trial % 4 else lo + (hi - lo) * rng.uniform(0, 0.08, 1 + trial % 2)
+    coef = rng.uniform(0.5, 2.0) * (1 if trial % 3 else -1)
+    curve = rng.uniform(0, 30) if trial % 5 == 0 else 0.0  # a root-free bend: F far from linear
+
+    def F(t):
+        return coef * np.prod([t - r for r in roots], axis=0) * np.exp(curve * (t - lo)) + 0 * t
+    return F
+
+
+def test_the_fine_scan_evaluating_from_the_near_end_picks_the_full_scans_bracket():
+    """Random F on fine grids left and right of t = 0 (and straddling it) with 0-3 sign changes
+    anywhere: the bracket nearest 0 (and F at its ends) is the one the whole grid's evaluation gives;
+    the ends are never evaluated again, and the rest of the grid only when the points up to the
+    secant's root hold no sign change."""
+    from planshift.planning.projection import _fine_scan
 
     rng = np.random.default_rng(5)
-    far_calls = 0
-    for trial in range(400):
+    rest_calls = short = 0
+    for trial in range(600):
         a = rng.uniform(0.0, 0.095)
-        ts = np.linspace(a, a + 0.005, 41) if trial % 2 else np.linspace(-a - 0.005, -a, 41)
-        roots = rng.uniform(ts[0], ts[-1], int(rng.integers(0, 4)))
-        coef = rng.uniform(0.5, 2.0)
-
-        def F(t):
-            return coef * np.prod([t - r for r in roots], axis=0) * (1 if trial % 3 else -1) + 0 * t
-        calls = []
-        f = _near_half_first(lambda t: (calls.append(len(t)), F(t))[1], ts)
+        ts = (np.linspace(a, a + 0.005, 41) if trial % 2 else np.linspace(-a - 0.005, -a, 41)) if trial % 7 \
+            else np.linspace(-a * 0.05, 0.005 - a * 0.05, 41)
+        F = _random_f(rng, ts[0], ts[-1], trial)
         full = F(ts)
-        k, want = nearest(ts, f), nearest(ts, full)
+        calls = []
+        f = np.array(_fine_scan(lambda t: (calls.append(t.copy()), F(t))[1], ts, full[0], full[-1]))
+        k, want = _nearest(ts, f), _nearest(ts, full)
         assert k == want, trial
         if k is not None:
             assert f[k] == full[k] and f[k + 1] == full[k + 1]
-        far_calls += len(calls) == 2
-        assert sum(calls) <= len(ts) and (len(calls) == 1 or want is None or sum(calls) == len(ts))
-    assert 50 < far_calls < 350
+        asked = np.concatenate(calls) if calls else np.empty(0)
+        assert len(asked) == len(set(asked.tolist())) <= 39 and ts[0] not in asked and ts[-1] not in asked
+        rest_calls += len(calls) == 2
+        short += len(asked) < 30
+    assert 20 < rest_calls < 300 and short > 80
+
+
+def test_the_coarse_scan_evaluating_out_from_the_middle_picks_the_full_scans_bracket():
+    """Random F on the ±0.1 grid with 0-3 sign changes anywhere: the span out from the middle gives the
+    whole grid's nearest bracket (and F at its ends), each point evaluated once at most."""
+    from planshift.planning.projection import _SCAN_GRID, _coarse_scan
+
+    rng = np.random.default_rng(6)
+    ts = _SCAN_GRID
+    sizes = []
+    for trial in range(600):
+        lo = rng.uniform(-0.1, 0.0) if trial % 4 else -0.1
+        F = _random_f(rng, lo, lo + rng.uniform(0.02, 0.2), trial)
+        full = F(ts)
+        calls = []
+        f = np.array(_coarse_scan(lambda t: (calls.append(t.copy()), F(t))[1], ts))
+        k, want = _nearest(ts, f), _nearest(ts, full)
+        assert k == want, trial
+        if k is not None:
+            assert f[k] == full[k] and f[k + 1] == full[k + 1]
+        asked = np.concatenate(calls)
+        assert len(asked) == len(set(asked.tolist())) <= 41
+        sizes.append(len(calls))
+    assert {1, 2, 3} <= set(sizes)

@@ -6,6 +6,8 @@ one-dimensional and solved as such (:func:`_project`).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from planshift.errors import SolverError
@@ -36,8 +38,9 @@ def _project(model, b, p0, y_pushed, n):
     by an NLP from t = 0, which may stop at a farther root: F is scanned on a 5 mm grid (one
     vectorised evaluation of the SVM), the sign change nearest 0 is scanned again on a
     0.125 mm grid, and the root is the secant of that bracket (off by ~h²·F''/F' < 1e-7 for
-    a kernel width of centimetres).  Two SVM evaluations: ~0.3 ms instead of an IPOPT solve,
-    and no solver to build on a model's first plan.
+    a kernel width of centimetres).  Each scan evaluates only the grid points the nearest sign
+    change needs (:func:`_coarse_scan`, :func:`_fine_scan`; the full grids' answer bit for bit):
+    ~0.2 ms instead of an IPOPT solve, and no solver to build on a model's first plan.
 
     Raises
     ------
@@ -52,68 +55,118 @@ def _project(model, b, p0, y_pushed, n):
         X[:, len(p0):] = rest
         return b.F_rows(X)
 
-    ts = _SCAN_GRID
-    for scan in range(2):
-        if scan == 0:
-            # the middle of the grid first: a bracket there is nearer 0 than any outside it, so it
-            # is the whole scan's answer, bit for bit (the same grid points), at a fifth of the kernel
-            # evaluations — the contact a via point starts from is usually close to F = 0
-            mid = slice(_SCAN_POINTS // 2 - _SCAN_POINTS // 10, _SCAN_POINTS // 2 + _SCAN_POINTS // 10 + 1)
-            f_mid = F(ts[mid])
-            if (np.sign(f_mid[:-1]) * np.sign(f_mid[1:]) <= 0).any():
-                ts, f = ts[mid], f_mid
-            else:  # the rest of the grid only: each row's F does not depend on the rows beside it
-                f = np.empty(_SCAN_POINTS)
-                f[mid] = f_mid
-                outer = F(np.concatenate([ts[: mid.start], ts[mid.stop:]]))
-                f[: mid.start], f[mid.stop:] = outer[: mid.start], outer[mid.start:]
-        else:
-            # halves only where a row costs enough: each call has a fixed cost (~15 numpy calls)
-            f = _near_half_first(F, ts) if len(ts) * _n_terms(b) >= _HALVES_MIN_TERMS else F(ts)
-        at = (np.sign(f[:-1]) * np.sign(f[1:]) <= 0).nonzero()[0]  # brackets [t_k, t_k+1] holding a root
-        if not len(at):
-            raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
-                              "along the push normal", solver="bracket", status="no_root")
-        # the bracket nearest t = 0 (its distance to 0; 0 when it straddles it)
-        k = int(at[np.maximum(0.0, np.maximum(ts[at], -ts[at + 1])).argmin()])
-        if scan == 0:
-            ts = linspace(ts[k], ts[k + 1], _SCAN_POINTS)
-    f0, f1 = float(f[k]), float(f[k + 1])
+    ts = _SCAN_GRID_LIST
+    f = _coarse_scan(F, _SCAN_GRID)
+    k = _nearest_bracket(ts, f)
+    # the fine grid's ends are the coarse bracket's ends (linspace keeps both bits): their F is known
+    fine = linspace(ts[k], ts[k + 1], _SCAN_POINTS)
+    f = _fine_scan(F, fine, f[k], f[k + 1])
+    ts = fine.tolist()
+    k = _nearest_bracket(ts, f)
+    f0, f1 = f[k], f[k + 1]
     t = ts[k] if f0 == f1 else ts[k] + (ts[k + 1] - ts[k]) * f0 / (f0 - f1)
-    return p0 + float(t) * n
+    return p0 + t * n
 
 
-#: kernel terms (rows × support vectors) of a fine scan from which its near half is evaluated first.
-#: Measured (bench/README.md, branch issue13j): a call costs ~45 µs, a term ~0.02 µs; at the paper
-#: model's 156 support vectors the second call cost more than the halves saved (a T3 plan's F 0.45 →
-#: 0.6 ms), at 4× the budget's 485–709 the halves save (a 41-row scan there is ~0.5 ms)
-_HALVES_MIN_TERMS = _SCAN_POINTS * 400
+#: the coarse grid as Python floats, for the scans' bookkeeping
+_SCAN_GRID_LIST = _SCAN_GRID.tolist()
 
 
-def _n_terms(b) -> int:
-    """Support vectors in F's kernel expansion (0 when F is not a fitted BoundarySVM's)."""
-    A = getattr(getattr(b, "svm", None), "_A", None)
-    return 0 if A is None else len(A)
+# The scans' bookkeeping is in Python floats on lists of <= 41 values: a sign test and an argmin
+# over them cost ~2 µs so, where the same in numpy was ~6 calls of ~4 µs each on this machine
+# (bench/README.md, issue13p).  The tests are numpy's to the bit: sign(a)·sign(b) <= 0 is
+# "a <= 0 <= b or b <= 0 <= a" (a zero brackets, a NaN — a point not evaluated — does not), and the
+# first bracket of least distance to 0 is what argmin picks.
+
+def _has_bracket(f: list) -> bool:
+    """Does ``f`` change sign between neighbours (np.sign(f[:-1]) * np.sign(f[1:]) <= 0 anywhere)?"""
+    for a, b in zip(f, f[1:]):
+        if a <= 0.0 <= b or b <= 0.0 <= a:
+            return True
+    return False
 
 
-def _near_half_first(F, ts: np.ndarray) -> np.ndarray:
-    """F on the fine grid ``ts`` (one side of t = 0), the half nearer 0 first: if it holds a sign
-    change, the nearest one is there and the far half is left unevaluated (NaN, which brackets
-    nothing), else the far half too — the whole scan's answer bit for bit, since each row's F does
-    not depend on the rows beside it.  Half the kernel evaluations when the root is near the
-    contact; one more call when it is not (a larger model pays per row: 3.5× the support vectors
-    at 4× the budget)."""
-    f = np.full(len(ts), np.nan)
-    half = len(ts) // 2
-    if ts[0] >= 0:
-        near, far = slice(0, half + 1), slice(half + 1, len(ts))
-    elif ts[-1] <= 0:
-        near, far = slice(half, len(ts)), slice(0, half)
-    else:  # straddles 0 (not on the first scan's grid): no near side
-        return F(ts)
-    f[near] = F(ts[near])
-    if not (np.sign(f[:-1]) * np.sign(f[1:]) <= 0).any():
-        f[far] = F(ts[far])
+def _nearest_bracket(ts: list, f: list) -> int:
+    """The bracket [t_k, t_k+1] of ``f`` on the grid ``ts`` nearest t = 0 (its distance to 0, 0 when it
+    straddles it; the first of equal ones).
+
+    Raises
+    ------
+    SolverError : no sign change (status ``"no_root"``).
+    """
+    best, k_best = math.inf, -1
+    for k in range(len(f) - 1):
+        a, b = f[k], f[k + 1]
+        if a <= 0.0 <= b or b <= 0.0 <= a:
+            d = max(0.0, max(ts[k], -ts[k + 1]))
+            if d < best:
+                best, k_best = d, k
+    if k_best < 0:
+        raise SolverError(f"via-point projection: F has no zero within {PROJECT_REACH:g} of the contact "
+                          "along the push normal", solver="bracket", status="no_root")
+    return k_best
+
+
+def _fill(F, ts: np.ndarray, f: list, idx: list) -> None:
+    """f[i] = F(ts[i]) for i in ``idx`` in one call (each row's F does not depend on the rows beside it)."""
+    if idx:
+        for i, v in zip(idx, F(ts[idx[0]:idx[-1] + 1] if idx[-1] - idx[0] + 1 == len(idx) else ts[idx]).tolist()):
+            f[i] = v
+
+
+def _coarse_scan(F, ts: np.ndarray) -> list:
+    """F on the 5 mm grid ``ts`` (symmetric about t = 0), as far out from the middle as the nearest
+    bracket needs; the points left out are NaN.
+
+    A span of grid points symmetric about the middle holds every bracket nearer 0 than any bracket
+    outside it (one inside ends at most a grid step nearer than one outside begins), so when the span
+    holds a sign change, the nearest of the whole grid is there: the whole scan's answer, bit for bit.
+    The middle ±4 points first (the contact a via point starts from is often close to F = 0); else the
+    span out to where the line through the middle's ends meets 0, plus two points (F is smooth on the
+    scale of the kernel width, so the extrapolation is rarely short); else the rest.  On the paper
+    models the nearest bracket is 1–12 points out (bench/README.md, issue13p): the span is ~10 rows
+    where the rest of the grid was 32, and an exp of a kernel term is what a row costs.
+    """
+    n = len(ts)
+    c, r = n // 2, n // 10
+    f = [math.nan] * n
+    _fill(F, ts, f, list(range(c - r, c + r + 1)))
+    if _has_bracket(f):
+        return f
+    lo, hi = f[c - r], f[c + r]
+    if lo != hi:  # the root of the line through the middle's ends, in grid steps from the middle
+        t_lo, t_hi = float(ts[c - r]), float(ts[c + r])
+        steps = abs(t_lo - lo * (t_hi - t_lo) / (hi - lo)) / (float(ts[1]) - float(ts[0]))
+        if math.isfinite(steps) and r < steps + 2 < c:
+            reach = int(steps) + 2
+            _fill(F, ts, f, list(range(c - reach, c - r)) + list(range(c + r + 1, c + reach + 1)))
+            if _has_bracket(f):
+                return f
+    _fill(F, ts, f, [i for i in range(n) if f[i] != f[i]])  # the points still NaN
+    return f
+
+
+def _fine_scan(F, ts: np.ndarray, f_first: float, f_last: float) -> list:
+    """F on the fine grid ``ts`` inside a coarse bracket, whose ends' F are ``f_first`` and ``f_last``
+    (the coarse scan's), from the end nearer t = 0 only as far as the nearest sign change needs; the
+    points left out are NaN.
+
+    On one side of 0 the bracket nearest 0 is the first sign change from the near end, so every point
+    before it is needed and none after: the points up to two past where the secant of the ends puts
+    the root (F is close to linear over 5 mm), then, only if they hold no sign change, the rest.  A
+    bracket straddling 0 has no near end: the whole grid.
+    """
+    m = len(ts)
+    f = [math.nan] * m
+    f[0], f[-1] = a, b = float(f_first), float(f_last)
+    x = (m - 1) * a / (a - b) if a != b else math.nan  # the secant's root, in fine grid steps
+    if math.isfinite(x) and (ts[0] >= 0 or ts[-1] <= 0):
+        j = int(x)  # it lies in [t_j, t_j+1]
+        near = list(range(1, min(m - 1, j + 3))) if ts[0] >= 0 else list(range(max(1, j - 1), m - 1))
+        _fill(F, ts, f, near)
+        if _has_bracket(f):
+            return f
+    _fill(F, ts, f, [i for i in range(1, m - 1) if f[i] != f[i]])
     return f
 
 
