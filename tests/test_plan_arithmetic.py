@@ -146,3 +146,28 @@ def test_the_kept_contact_offsets_are_computed_afresh_and_follow_new_contacts():
         for way in (np.array([1.0]), np.array([-1.0])):
             for _ in range(2):  # the second call is the kept one
                 assert _contact_offset(b, way) == fresh(way)
+
+
+def test_the_local_fit_at_an_infinite_width_is_solved_once_per_fit_bit_for_bit():
+    """At an infinite kernel width every step weighs 1 wherever x is, so local_one keeps one fit: it is
+    the four reweightings on unit weights bit for bit at every query, and a refit on other data, a new
+    prior or a support below the one asked for is not answered from the kept one."""
+    rng = np.random.default_rng(16)
+    X = rng.normal(size=(90, 2))
+    du = rng.normal(size=(90, 1))
+    dv = 0.7 * du + 0.02 * rng.normal(size=(90, 1))
+    pm = PushMap(bandwidths=(np.inf,)).fit(X, du, dv)
+    lam = pm.prior * pm.u2_
+    want = pm._solve_P_one(np.ones(90), lam)
+    for x in rng.normal(size=(5, 2)):
+        P, sup = pm.local_one(x)
+        assert sup == 90.0 and np.array_equal(P, want)
+        P[...] = 0.0  # the caller's copy: the kept fit is not changed through it
+    assert np.array_equal(pm.local_one(X[0])[0], want)
+    assert pm.local_one(X[0], min_support=91.0)[0] is None
+    pm.prior = 3.0  # another prior: solved again
+    assert np.array_equal(pm.local_one(X[0])[0], pm._solve_P_one(np.ones(90), pm.prior * pm.u2_))
+    dv2 = -0.4 * du + 0.02 * rng.normal(size=(90, 1))
+    pm.fit(X, du, dv2)  # a refit on other data: solved again
+    again = pm.local_one(X[0])[0]
+    assert np.array_equal(again, pm._solve_P_one(np.ones(90), pm.prior * pm.u2_)) and again[0, 0] < 0

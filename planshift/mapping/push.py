@@ -292,8 +292,13 @@ class PushMap:
         self._require()
         z = (finite_vector(x, self.d_i_ + self.d_j_, "x") - self.x_mean_) / self.x_scale_
         if np.isinf(self.bandwidth_):
-            k = np.ones(len(self.Z_))
+            # every step weighs 1 wherever x is: the fit does not depend on the query, so it is
+            # solved once per fit and kept (the planner's contact check and the controller's every
+            # step on such a map solved the same four reweightings, ~0.3 ms, each time)
             sup = float(len(self.Z_))
+            if sup < min_support:
+                return None, sup
+            return self._P_everywhere().copy(), sup
         else:
             # the expressions of _weights and support: the numbers are theirs bit for bit (below 8
             # columns the squared distance summed column by column, in order, is what numpy's sum
@@ -311,6 +316,16 @@ class PushMap:
         if sup < min_support:
             return None, sup
         return self._solve_P_one(k, self.prior * self.u2_), sup
+
+    def _P_everywhere(self) -> np.ndarray:
+        """The local fit at an infinite kernel width (unit weights), kept per fit: the arrays it is
+        computed from are held with it, so a refit (new arrays) or another prior recomputes it."""
+        lam = self.prior * self.u2_
+        key = (self.du_, self.dv_, self.P_global_, lam, self.scale_)
+        hit = self.__dict__.get("_P_inf")
+        if hit is None or any(a is not b for a, b in zip(hit[0][:3], key[:3])) or hit[0][3:] != key[3:]:
+            hit = self._P_inf = (key, self._solve_P_one(np.ones(len(self.Z_)), lam))
+        return hit[1]
 
     def support(self, x) -> float:
         """Kernel weight of the training data at x (effective number of nearby pushing steps)."""
