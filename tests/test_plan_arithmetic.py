@@ -171,3 +171,20 @@ def test_the_local_fit_at_an_infinite_width_is_solved_once_per_fit_bit_for_bit()
     pm.fit(X, du, dv2)  # a refit on other data: solved again
     again = pm.local_one(X[0])[0]
     assert np.array_equal(again, pm._solve_P_one(np.ones(90), pm.prior * pm.u2_)) and again[0, 0] < 0
+
+
+def test_f_along_a_line_is_f_rows_bit_for_bit():
+    """Boundary.F_line (the projection's F on p0 + t·n with the pushed group fixed) gives F_rows' numbers
+    on the assembled rows, for pushers and pushed groups of 1 and 2 dimensions."""
+    rng = np.random.default_rng(17)
+    for d_i, d_j in ((1, 1), (2, 1), (2, 2), (1, 2)):
+        X = rng.uniform(-0.3, 0.3, (160, d_i + d_j))
+        d = np.where(X[:, 0] + 0.5 * X[:, -1] > 0.02, 1, -1)
+        svm = BoundarySVM(sigma=0.4, nu=50.0).fit(X, d)
+        b = Boundary(lower=0, upper=1, pusher=0, pushed=1, pusher_cols=list(range(d_i)),
+                     pushed_cols=list(range(d_i, d_i + d_j)), svm=svm, f_range=1.0, bin_width=0.1)
+        for _ in range(10):
+            p0, n, rest = rng.uniform(-0.3, 0.3, d_i), rng.normal(size=d_i), rng.uniform(-0.3, 0.3, d_j)
+            t = np.sort(rng.uniform(-0.1, 0.1, int(rng.integers(1, 42))))
+            rows = np.column_stack([p0[None, :] + t[:, None] * n[None, :], np.tile(rest, (len(t), 1))])
+            assert np.array_equal(b.F_line(p0, n, rest)(t), b.F_rows(rows)), (d_i, d_j)

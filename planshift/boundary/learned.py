@@ -16,7 +16,7 @@ from planshift.boundary.fit import boundary_from_arrays, boundary_stats, fit_bou
 from planshift.errors import PlanshiftError, SolverError
 from planshift.learning.reach import bin_centre, bin_label
 from planshift.boundary.svm.estimator import BoundarySVM
-from planshift.boundary.svm.kernel import kernel_expansion_cols
+from planshift.boundary.svm.kernel import kernel_expansion_cols, matvec
 from planshift.mapping.adapters import GroupMap
 
 # push_normal's memo: entries per boundary (a map's refit changes the key, so old
@@ -65,6 +65,55 @@ class Boundary:
         if cols is None or cols[0] is not svm._A:  # the expansion points by feature, kept per fit
             cols = self._F_cols = (svm._A, np.ascontiguousarray(svm._A.T))
         return kernel_expansion_cols(svm.scaler_.transform(X), cols[1], svm.dual_coef_, svm.sigma_, svm.intercept_)
+
+    def F_line(self, p0: np.ndarray, n: np.ndarray, rest: np.ndarray):
+        """t ↦ F([p0 + t·n; rest]) for a 1-D array t: :meth:`F_rows` of those rows, bit for bit.
+
+        The via-point projection evaluates F along one line a few times a plan.  On it the pushed
+        group's features are the same in every row, so their squared differences to the support
+        vectors are computed once for the line and added to every row (the same numbers, added in
+        the same order: the pusher's features first, then each of the pushed group's), and the
+        rows are not assembled and scaled as a matrix first: each pusher feature is
+        ((p0_f + t·n_f) − mean_f) / scale_f, :meth:`F_rows`' arithmetic on each element.
+        """
+        svm = self.svm
+        p0, n, rest = (np.asarray(v, float).reshape(-1) for v in (p0, n, rest))
+        if not hasattr(svm, "_A"):  # not a fitted BoundarySVM: F_rows says what is wrong
+            return lambda t: self.F_rows(np.column_stack([p0[None, :] + t[:, None] * n[None, :],
+                                                          np.tile(rest, (len(t), 1))]))
+        cols = self.__dict__.get("_F_cols")
+        if cols is None or cols[0] is not svm._A:
+            cols = self._F_cols = (svm._A, np.ascontiguousarray(svm._A.T))
+        A, mean, scale, d = cols[1], svm.scaler_.mean, svm.scaler_.scale, len(p0)
+        const = []
+        for j in range(len(rest)):
+            c = (rest[j] - mean[d + j]) / scale[d + j] - A[d + j]
+            c *= c
+            const.append(c)
+        gain, coef, b0 = -1.0 / (svm.sigma_ * svm.sigma_), svm.dual_coef_, svm.intercept_
+
+        def F(t):
+            K = tmp = None
+            for f in range(d):
+                x = t * n[f]
+                x += p0[f]
+                x -= mean[f]
+                x /= scale[f]
+                if K is None:
+                    K = np.subtract.outer(x, A[f])
+                    K *= K
+                else:
+                    tmp = np.subtract.outer(x, A[f], out=tmp)
+                    tmp *= tmp
+                    K += tmp
+            for c in const:
+                K += c
+            K *= gain
+            np.exp(K, out=K)
+            out = matvec(K, coef)
+            out += b0
+            return out
+        return F
 
     def gradF(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(self.svm.gradient(np.asarray(x, float)[None, :])[0], float)

@@ -49,11 +49,7 @@ def _project(model, b, p0, y_pushed, n):
     p0, n = np.asarray(p0, float), np.asarray(n, float)
     rest = np.asarray(y_pushed, float).reshape(-1)
 
-    def F(t):
-        X = np.empty((len(t), len(p0) + len(rest)))
-        X[:, :len(p0)] = p0[None, :] + t[:, None] * n[None, :]
-        X[:, len(p0):] = rest
-        return b.F_rows(X)
+    F = b.F_line(p0, n, rest)  # t ↦ F([p0 + t·n; rest]), F_rows' numbers
 
     ts = _SCAN_GRID_LIST
     f = _coarse_scan(F, _SCAN_GRID)
