@@ -15,7 +15,7 @@ One JSON line per data set: dataset, n, ours_s, libsvm_s (medians), ratio
 (median over repeats of ours/libsvm of the same repeat), ours_bacc, libsvm_bacc,
 plus sigma, nu, support-vector counts, our working-set report, and the same
 three numbers (learn_s, learn_ratio, learn_bacc) for the configuration learning uses
-(``max_points=1000, near_fraction=0``; see :mod:`planshift.learning.protocol`).
+(``max_points=LEARN_MAX_POINTS, near_fraction=0``; see :mod:`planshift.learning.protocol`).
 
 Data sets: ``paper`` = ``tests/data/paper_boundary_12.npz`` (keys X (n, 3):
 hand x, hand y, box q; d (n,) +1/-1) when it exists, split 70/30 stratified;
@@ -34,7 +34,7 @@ all training points, on our scaled features.  CPU time (``time.process_time``) o
 alternating ``--repeats`` times; ``search_ratio`` is the median of ours / GridSearchCV.  Data
 sets: ``paper`` and the boundaries of a model learned on the paper scene (``learned-<i>-<j>``,
 seed ``--learn-seed``, its B_ij as the learn last fitted it, split 70/30 stratified), ours in
-the configuration learning uses (``max_points=1000, near_fraction=0``) and, for ``paper``, with
+the configuration learning uses (``max_points=LEARN_MAX_POINTS, near_fraction=0``) and, for ``paper``, with
 the defaults too.
 
 Usage::
@@ -62,11 +62,12 @@ from sklearn.svm import SVC  # noqa: E402  (benchmark-only dependency)
 from planshift.boundary.svm.estimator import BoundarySVM  # noqa: E402
 from planshift.boundary.svm.selection import balanced_accuracy, stratified_split  # noqa: E402
 from planshift.boundary.svm.synth import paper_like_boundary_data, shell_data  # noqa: E402
+from planshift.learning.protocol import LEARN_MAX_POINTS  # noqa: E402
 
 PAPER_NPZ = ROOT / "tests" / "data" / "paper_boundary_12.npz"
-# The configuration learning uses (planshift.learning.protocol: 1000 points, uniform
+# The configuration learning uses (planshift.learning.protocol: its working-set cap, uniform
 # subsampling), reported alongside the defaults as learn_*.
-LEARN_KW = {"max_points": 1000, "near_fraction": 0.0}
+LEARN_KW = {"max_points": LEARN_MAX_POINTS, "near_fraction": 0.0}
 
 
 def load_dataset(name: str):
@@ -244,7 +245,7 @@ def main(argv=None) -> None:
     ap.add_argument("--learn-seed", type=int, default=0, help="seed of the learned model (--search)")
     args = ap.parse_args(argv)
     if args.search:
-        learn_cfg = {"max_points": 1000, "near_fraction": 0.0}
+        learn_cfg = dict(LEARN_KW)
         _, X, d, Xt, dt = load_dataset("paper")
         print(json.dumps(run_fixed_cpu("paper", args.repeats)), flush=True)
         # ours_learn_exact: the working-set OSQP ranking the Nystroem one replaced (same run)
