@@ -147,6 +147,12 @@ def make_engine(url: str, *, read_only: bool = False) -> Engine:
         dbapi_conn.execute("PRAGMA synchronous=FULL")
         _record.info["planshift_sync"] = "FULL"
         dbapi_conn.execute("PRAGMA foreign_keys=ON")
+        # A burst can take the WAL past its auto-checkpoint size (a checkpoint that cannot get the
+        # lock in time); SQLite never shrinks the file by itself.  With this limit the WAL is cut back
+        # to twice the auto-checkpoint size whenever it is reset, so the disk it holds stays bounded.
+        pages = dbapi_conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0]
+        page = dbapi_conn.execute("PRAGMA page_size").fetchone()[0]
+        dbapi_conn.execute(f"PRAGMA journal_size_limit={2 * max(int(pages), 1) * (int(page) + 24)}")
 
     @event.listens_for(engine, "begin")
     def _begin(conn: Connection) -> None:
