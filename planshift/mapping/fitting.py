@@ -89,12 +89,15 @@ def damped_pinv_solve(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarra
 
 def weighted_median(e: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Row-wise weighted median of e (Q, N) with weights w (Q, N)."""
+    Q, N = e.shape
     order = np.argsort(e, axis=1)
-    es = np.take_along_axis(e, order, axis=1)
-    cw = np.cumsum(np.take_along_axis(w, order, axis=1), axis=1)
+    # flat indices of the sorted entries: one gather of w in sorted order (take_along_axis's),
+    # and of e only the one entry per row that is the median (the whole sorted e was gathered)
+    order += (np.arange(Q) * N)[:, None]
+    cw = np.cumsum(np.ravel(w).take(order), axis=1)
     half = 0.5 * cw[:, -1:]
     idx = np.argmax(cw >= half, axis=1)
-    return es[np.arange(len(e)), idx]
+    return np.ravel(e).take(order[np.arange(Q), idx])
 
 
 def robust_linear(du: np.ndarray, dv: np.ndarray, iters: int = 30) -> tuple[np.ndarray, float]:

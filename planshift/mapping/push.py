@@ -133,11 +133,22 @@ class PushMap:
             cached = self._rmse = float(np.sqrt(np.mean(res**2)))
         return cached
 
-    def _weights(self, Zq: np.ndarray, h: float) -> np.ndarray:
+    def _weights(self, Zq: np.ndarray, h: float, half_d2: np.ndarray | None = None) -> np.ndarray:
+        """Gaussian kernel weights (Q, N) of the queries ``Zq`` against the training data.
+
+        ``half_d2``, if given, is :meth:`_half_sq_dist` of ``Zq``: the bandwidth choice weighs the
+        same queries at every width, and the (Q, N, d) differences were most of each call.
+        """
         if np.isinf(h):
             return np.ones((len(Zq), len(self.Z_)))
-        d2 = ((Zq[:, None, :] - self.Z_[None, :, :]) ** 2).sum(-1)
-        return np.exp(-0.5 * d2 / h**2)
+        if half_d2 is None:
+            half_d2 = self._half_sq_dist(Zq)
+        return np.exp(half_d2 / h**2)
+
+    def _half_sq_dist(self, Zq: np.ndarray) -> np.ndarray:
+        """−½ × squared distances (Q, N) of ``Zq`` to the training data: the exponent of
+        :meth:`_weights` before the division by h² (the same operations in the same order)."""
+        return -0.5 * ((Zq[:, None, :] - self.Z_[None, :, :]) ** 2).sum(-1)
 
     def _solve_P(self, K: np.ndarray) -> np.ndarray:
         """Robust local fit for each row of kernel weights K: (Q, d_j, d_i).
@@ -158,7 +169,10 @@ class PushMap:
         P = None
         for it in range(4):
             if it > 0:
-                e = np.linalg.norm(dv[None] - np.einsum("qji,ni->qnj", P, du), axis=2)
+                r = dv[None] - np.einsum("qji,ni->qnj", P, du)
+                r *= r
+                # = np.linalg.norm(r, axis=2), which is this; one pushed coordinate: the sum of one term
+                e = np.sqrt(r[:, :, 0] if r.shape[2] == 1 else np.add.reduce(r, axis=2))
                 scale = np.maximum(1.4826 * weighted_median(e, K), self.scale_)
                 W = K * np.clip(1.0 - (e / (4.685 * scale[:, None])) ** 2, 0.0, None) ** 2
             A = np.einsum("qn,nik->qik", W, uu) + lam * np.eye(self.d_i_)[None]
@@ -219,8 +233,9 @@ class PushMap:
         N = len(self.Z_)
         idx = np.arange(N) if N <= 400 else np.linspace(0, N - 1, 400).astype(int)
         best = (np.inf, self.bandwidths[-1])
+        half_d2 = self._half_sq_dist(self.Z_[idx]) if not all(np.isinf(self.bandwidths)) else None
         for h in self.bandwidths:
-            W = self._weights(self.Z_[idx], h)
+            W = self._weights(self.Z_[idx], h, half_d2)
             W[np.arange(len(idx)), idx] = 0.0
             P = self._solve_P(W)
             err = self.dv_[idx] - np.einsum("nji,ni->nj", P, self.du_[idx])
