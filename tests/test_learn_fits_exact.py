@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from planshift.learning.protocol import _group_map
+from planshift.mapping.adapters import GroupMap
 from planshift.mapping.fitting import weighted_median
 from planshift.mapping.push import PushMap
 
@@ -96,3 +98,26 @@ def test_bandwidth_choice_weighs_and_fits_as_before(n, d_i, d_j, ties):
         if score < best[0] * (1 - 1e-9):
             best = (score, h)
     assert pm.bandwidth_ == best[1]
+
+
+def test_a_mapping_fitted_on_the_same_steps_is_reused_and_any_change_refits():
+    rng = np.random.default_rng(3)
+    x, du, dv = _push_data(rng, 120, 2, 1)
+    y_low_prev, y_up_prev = x[:, :2], x[:, 2:]
+    y_low, y_up = y_low_prev + du, y_up_prev + dv
+    first = GroupMap().fit_steps(y_low_prev, y_low, y_up_prev, y_up)
+    # the same numbers in other arrays (a refit's selection of the stored steps): the same map
+    again = _group_map(first, y_low_prev.copy(), y_low.copy(), y_up_prev.copy(), y_up.copy())
+    assert again is first
+    # one step more, or one number changed in its last bit: a new fit, equal to a fresh one
+    more = [np.vstack([a, a[:1]]) for a in (y_low_prev, y_low, y_up_prev, y_up)]
+    changed = [a.copy() for a in (y_low_prev, y_low, y_up_prev, y_up)]
+    changed[3][7, 0] = np.nextafter(changed[3][7, 0], 1.0)
+    for args in (more, changed):
+        gm = _group_map(first, *args)
+        assert gm is not first
+        fresh = GroupMap().fit_steps(*args)
+        assert gm.bandwidth_ == fresh.bandwidth_
+        assert all(gm.to_arrays()[k].tobytes() == fresh.to_arrays()[k].tobytes() for k in fresh.to_arrays())
+        assert gm.follow_.tobytes() == fresh.follow_.tobytes()
+    assert _group_map(None, y_low_prev, y_low, y_up_prev, y_up).bandwidth_ == first.bandwidth_

@@ -298,8 +298,9 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
         ups = np.isin(lab, [up for _, up in ctx])
         if np.count_nonzero(ups) < 5:
             continue
-        gm = GroupMap().fit_steps(data["y_prev"][ups][:, groups[p]], data["y"][ups][:, groups[p]],
-                                  data["y_prev"][ups][:, groups[h]], data["y"][ups][:, groups[h]])
+        before = None if prev is None else (prev.links.get((p, h)) if (p, h) in direct else prev.maps.get(h))
+        gm = _group_map(before, data["y_prev"][ups][:, groups[p]], data["y"][ups][:, groups[p]],
+                        data["y_prev"][ups][:, groups[h]], data["y"][ups][:, groups[h]])
         if (p, h) in direct:
             links[(p, h)] = gm
         else:
@@ -343,6 +344,24 @@ def _fit(scene, seed, settings, disc: ModeDiscovery, prev: Model | None, *, refi
     return Model(scene=scene, seed=seed, settings=settings, discovery=disc, kin=kin, maps=maps, links=links,
                  boundaries=boundaries, reach=prev.reach if prev is not None else ReachDatabase(radius={}),
                  stats={"defects": {"boundaries": failed}} if failed else {})
+
+
+def _group_map(before: GroupMap | None, y_low_prev, y_low, y_up_prev, y_up) -> GroupMap:
+    """``GroupMap().fit_steps(...)``, or ``before`` when it was fitted on these very steps.
+
+    A refit whose link saw no new pushing step (step 6's after frontier pushes that moved
+    nothing new, or step 5's for a link explored no further) would repeat the previous fit on
+    the same numbers; the fit is deterministic, so the previous map is the same bits.  It was a
+    quarter of the mapping fits' cost at 4x the budget (two of eight fits, 831 and 282 steps).
+    """
+    if before is not None and before.X_ is not None:
+        x = np.hstack([np.asarray(y_low_prev, float), np.asarray(y_up_prev, float)])
+        du = np.asarray(y_low, float) - np.asarray(y_low_prev, float)
+        dv = np.asarray(y_up, float) - np.asarray(y_up_prev, float)
+        if all(a.shape == b.shape and a.tobytes() == b.tobytes()
+               for a, b in ((x, before.X_), (du, before.du_), (dv, before.dv_))):
+            return before
+    return GroupMap().fit_steps(y_low_prev, y_low, y_up_prev, y_up)
 
 
 NEW_FACE = 5  # contacts of a push direction that make it new to a boundary fitted with fewer than MIN_FACE
