@@ -9,10 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from planshift.learning.model import Model
 from planshift.learning.protocol import _group_map
+from planshift.learning.replay import replay_reach
 from planshift.mapping.adapters import GroupMap
 from planshift.mapping.fitting import weighted_median
 from planshift.mapping.push import PushMap
+from planshift.world.babble import babble
 
 
 def _old_weighted_median(e, w):
@@ -121,3 +124,70 @@ def test_a_mapping_fitted_on_the_same_steps_is_reused_and_any_change_refits():
         assert all(gm.to_arrays()[k].tobytes() == fresh.to_arrays()[k].tobytes() for k in fresh.to_arrays())
         assert gm.follow_.tobytes() == fresh.follow_.tobytes()
     assert _group_map(None, y_low_prev, y_low, y_up_prev, y_up).bandwidth_ == first.bandwidth_
+
+
+def _same_db(a, b):
+    ma, aa = a.to_arrays()
+    mb, ab = b.to_arrays()
+    assert ma == mb
+    assert list(a.cells) == list(b.cells)  # and in the same (insertion) order
+    assert sorted(aa) == sorted(ab)
+    assert all(aa[k].shape == ab[k].shape and aa[k].tobytes() == ab[k].tobytes() for k in aa)
+
+
+def _observe_log(disc, log):
+    for t in range(len(log.y)):
+        disc.observe(log.y[t], theta=log.theta[t], new_episode=bool(t == 0 or log.episode[t] != log.episode[t - 1]))
+
+
+def test_a_resumed_reach_replay_equals_the_whole_one(paper_model):
+    model = Model.from_bytes(paper_model.to_bytes())  # a copy: its discovery takes more steps
+    first_db, first = replay_reach(model)
+    assert first.start == 0 and first.n == model.discovery.n_steps_
+    _same_db(first_db, paper_model.reach) if not paper_model.reach.stops else None
+    _observe_log(model.discovery, babble("paper", 400, 11))
+    assert model.discovery.n_steps_ > first.n
+    whole, _ = replay_reach(model)
+    resumed, state = replay_reach(model, resume=first)
+    assert state.start == first.n  # it did resume ...
+    _same_db(resumed, whole)       # ... to the same database
+    assert first_db.cells.keys() <= resumed.cells.keys()
+    # the earlier replay's database is not changed by the resumed one
+    again, _ = replay_reach(Model.from_bytes(paper_model.to_bytes()))
+    _same_db(first_db, again)
+
+
+def test_a_replay_resumed_inside_an_episode_carries_the_transition_sequence_on(paper_model):
+    """Resumed at every few hundred steps, in the middle of an episode (τ and g not at their
+    reset values), the replay gives the whole one's database."""
+    model = paper_model
+    whole, _ = replay_reach(model)
+    ep, modes = model.discovery.all_data()["episode"], model.discovery.all_data()["mode"]
+    cuts = [k for k in range(200, len(ep) - 1, 250) if ep[k] == ep[k - 1] == ep[k + 1]]
+    deep = 0
+    for k in cuts:
+        db_k, state = replay_reach(model, upto=k)
+        deep += len(state.tau) > 1
+        db, resumed = replay_reach(model, resume=state)
+        assert resumed.start == k
+        _same_db(db, whole)
+    assert len(cuts) >= 5 and deep >= 1 and np.any(modes >= 0)
+
+
+def test_a_reach_replay_with_another_boundary_or_other_steps_replays_all(paper_model):
+    model = Model.from_bytes(paper_model.to_bytes())
+    _, first = replay_reach(model)
+    # a boundary refitted (another object, even with the same numbers): its labels may differ
+    key = sorted(model.boundaries)[0]
+    other = Model.from_bytes(model.to_bytes())
+    model.boundaries[key] = other.boundaries[key]
+    db, state = replay_reach(model, resume=first)
+    assert state.start == 0
+    whole, _ = replay_reach(model)
+    _same_db(db, whole)
+    # the stored steps' modes relabelled: the earlier replay's prefix no longer holds
+    model = Model.from_bytes(paper_model.to_bytes())
+    _, first = replay_reach(model)
+    first.mode = first.mode.copy()
+    first.mode[5] = -1 if first.mode[5] >= 0 else 0
+    assert replay_reach(model, resume=first)[1].start == 0

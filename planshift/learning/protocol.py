@@ -34,7 +34,8 @@ from planshift.boundary.learned import Boundary
 from planshift.mapping.adapters import GroupMap, Kinematics
 from planshift.learning.model import Model, Settings
 from planshift.modes.discovery import ModeDiscovery
-from planshift.learning.reach import ReachDatabase, TransitionTracker
+from planshift.learning.reach import ReachDatabase
+from planshift.learning.replay import replay_reach
 from planshift.world.scene import Scene, load_scene
 from planshift.boundary.svm.estimator import BoundarySVM
 from planshift.boundary.svm.selection import NU_GRID, SIGMA_GRID
@@ -181,7 +182,7 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
         keep3 = ex.run(budget.explore3_steps, deepest=True)
         within(0.8)
         model = _fit(scene, seed, settings, disc, model, refit_boundaries="new")
-    model.reach = _reach(model)
+    model.reach, replayed = replay_reach(model)
     timings["explore3_s" if explore else "reach_s"] = time.perf_counter() - t0
 
     # 6. (ours) planned pushes to the frontier of every group's reach, and where pushes stop
@@ -193,7 +194,8 @@ def learn(scene: "Scene | dict | str | None" = "paper", *, seed: int = 0, budget
         frontier = fx.run(budget.frontier_steps, progress=lambda f: within(0.9 * f))
         model = _fit(scene, seed, settings, disc, model, refit_boundaries="new+directions",
                      progress=lambda f: within(0.9 + 0.09 * f))
-        model.reach = _reach(model)
+        # the replay resumes where step 5's ended when step 6 changed nothing it labels by
+        model.reach, _ = replay_reach(model, resume=replayed)
         model.reach.add_stops(fx.stops)
         timings["frontier_s"] = time.perf_counter() - t0
 
@@ -419,33 +421,3 @@ def _fit_boundary(disc, settings, seed, modes, pusher, pushed, x, d, contacts, p
     b.set_contacts(*contacts)
     b.fit_curves(x, d, n_nodes=settings.n_nodes, progress=curves)
     return b
-
-
-def _reach(model: Model) -> ReachDatabase:
-    """Replay every stored step through the transition tracker (III.26–III.29)."""
-    disc = model.discovery
-    db = ReachDatabase(radius={g: model.settings.reach_radius for g in range(len(model.groups))})
-    modes = range(len(disc.modes_))
-    sizes = {m: model.mode_size(m) for m in modes}
-
-    chains = {m: model.chain_of_mode(m) for m in modes}
-
-    def label(i, j, y):
-        c = chains[j]
-        b = model.boundary_between(c[-2], c[-1]) if c is not None and len(c) > 1 else None
-        if b is None:
-            return ("c0:0", "0")
-        return b.label_of(y, s_step=model.settings.s_step)
-
-    tracker = TransitionTracker(db, tip_group={m: model.tip_of_mode(m) for m in modes},
-                                group_values=lambda g, y: y[model.groups[g]], sizes=sizes,
-                                label_transition=label, base_mode=model.tip_mode(0),
-                                consistent=lambda m: chains[m] is not None)
-    data = disc.all_data()
-    ep_prev = None
-    for y, mode, ep in zip(data["y"], data["mode"], data["episode"]):
-        if ep != ep_prev:
-            tracker.reset()
-            ep_prev = ep
-        tracker.observe(None if mode < 0 else int(mode), y)
-    return db
