@@ -191,3 +191,47 @@ def test_a_reach_replay_with_another_boundary_or_other_steps_replays_all(paper_m
     first.mode = first.mode.copy()
     first.mode[5] = -1 if first.mode[5] >= 0 else 0
     assert replay_reach(model, resume=first)[1].start == 0
+
+
+def _old_straightness(b, gmap):
+    """explore._choose's per-choice loop, as it was."""
+    u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
+    inward, straight = {}, []
+    for ui, dv, sg in zip(u, b.contact_dv, np.sign(b.contact_dv)):
+        kk = sg.tobytes()
+        n_in = inward.get(kk)
+        if n_in is None:
+            n_in = inward[kk] = -b.push_normal(gmap, dv)
+        straight.append(abs(float(ui @ n_in)))
+    return np.array(straight)
+
+
+def test_the_explorers_contact_straightness_is_computed_once_per_boundary_and_map(paper_model):
+    from planshift.learning.explore import Explorer
+    from planshift.world.simulator import World
+
+    model = Model.from_bytes(paper_model.to_bytes())
+    ex = Explorer(World(model.scene), model, model.discovery, np.random.default_rng(0))
+    for (p, h), b in sorted(model.boundaries.items()):
+        gmap = model.map_between(p, h)
+        if gmap is None or b.contact_du is None:
+            continue
+        s1 = ex._straightness(b, gmap)
+        assert s1.tobytes() == _old_straightness(b, gmap).tobytes() and len(s1) == len(b.contact_du) > 0
+        assert ex._straightness(b, gmap) is s1  # the second choice does not loop again
+        # a refitted boundary (other contacts) or another map: computed anew, as the loop would
+        other = Model.from_bytes(model.to_bytes()).boundaries[(p, h)]
+        other.contact_du = b.contact_du + np.random.default_rng(1).normal(0.0, 0.01, b.contact_du.shape)
+        s2 = ex._straightness(other, gmap)
+        assert s2.tobytes() == _old_straightness(other, gmap).tobytes()
+        if b.contact_du.shape[1] > 1:  # a 1-D pusher's steps are all straight
+            assert s2.tobytes() != s1.tobytes()
+        gmap2 = Model.from_bytes(model.to_bytes()).map_between(p, h)
+        assert ex._straightness(other, gmap2) is not s2
+        # the same boundary given other contacts (set_contacts replaces the arrays): anew too
+        s1 = ex._straightness(b, gmap)  # cached again (one entry per pushed group)
+        assert ex._straightness(b, gmap) is s1
+        b.contact_du = other.contact_du
+        assert ex._straightness(b, gmap).tobytes() == _old_straightness(b, gmap).tobytes()
+        if b.contact_du.shape[1] > 1:
+            assert ex._straightness(b, gmap).tobytes() != s1.tobytes()

@@ -38,6 +38,7 @@ class Explorer:
     def __init__(self, world, model, discovery, rng: np.random.Generator) -> None:
         self.world, self.model, self.disc, self.rng = world, model, discovery, rng
         self.motion = ChainMotion(model)
+        self._straight: dict = {}  # pushed group -> (boundary, map, du, dv, |cos| per contact)
 
     def run(self, steps: int, *, deepest: bool) -> dict:
         scene = self.world.scene
@@ -106,18 +107,7 @@ class Explorer:
         if not len(seen):
             return None
         signs = np.sign(b.contact_dv[:, 0])
-        u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
-        # the normal depends on dv only through its sign pattern (Boundary.push_normal): one
-        # call per pattern, not per contact; each dot product as before
-        inward: dict[bytes, np.ndarray] = {}
-        straight = []
-        for ui, dv, sg in zip(u, b.contact_dv, np.sign(b.contact_dv)):
-            kk = sg.tobytes()
-            n_in = inward.get(kk)
-            if n_in is None:
-                n_in = inward[kk] = -b.push_normal(gmap, dv)
-            straight.append(abs(float(ui @ n_in)))
-        straight = np.array(straight)
+        straight = self._straightness(b, gmap)
         # Coverage by design: step 3 alternates the push direction from episode to episode
         # (both faces, so the reach region extends both ways; a face never pushed is tried
         # where the object's extent puts it) and flips it when a push
@@ -154,6 +144,34 @@ class Explorer:
                 "deepest": deepest, "lost": 0, "stall": 0, "ways": ways, "best": np.inf, "since": 0,
                 # the far face was put at the nearest free observation past it: the touch may go that far back
                 "max_travel": max(TOUCH_TRAVEL, depth) if polys is not None else TOUCH_TRAVEL}
+
+    def _straightness(self, b, gmap) -> np.ndarray:
+        """|cos| between each stored contact's pusher step and the inward push normal of its push.
+
+        It depends on the boundary's contacts and the mapping only, which stay the same while the
+        explorer runs (the model is refitted between runs): computed once per boundary and
+        mapping, not at every choice — per choice it grew with the contacts times the choices,
+        O(budget²) (58,451 contacts looped over in a paper learn at 4x the budget, 6,412 at 1x).
+        """
+        cache = self._straight
+        hit = cache.get(b.pushed)
+        if hit is not None and hit[0] is b and hit[1] is gmap and hit[2] is b.contact_du and hit[3] is b.contact_dv:
+            return hit[4]
+        u = b.contact_du / (np.linalg.norm(b.contact_du, axis=1, keepdims=True) + 1e-12)
+        # the normal depends on dv only through its sign pattern (Boundary.push_normal): one
+        # call per pattern, not per contact; each dot product as before
+        inward: dict[bytes, np.ndarray] = {}
+        straight = []
+        for ui, dv, sg in zip(u, b.contact_dv, np.sign(b.contact_dv)):
+            kk = sg.tobytes()
+            n_in = inward.get(kk)
+            if n_in is None:
+                n_in = inward[kk] = -b.push_normal(gmap, dv)
+            straight.append(abs(float(ui @ n_in)))
+        out = np.array(straight)
+        out.setflags(write=False)  # shared by every choice: nobody may change it
+        cache[b.pushed] = (b, gmap, b.contact_du, b.contact_dv, out)
+        return out
 
     def _far_face(self, b, y, seen, p, sign):
         """The contact ``p`` moved to the face never pushed, and the push direction there.
