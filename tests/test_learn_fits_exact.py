@@ -13,7 +13,7 @@ from planshift.learning.model import Model
 from planshift.learning.protocol import _group_map
 from planshift.learning.replay import replay_reach
 from planshift.mapping.adapters import GroupMap
-from planshift.mapping.fitting import weighted_median
+from planshift.mapping.fitting import argsort_rows, weighted_median
 from planshift.mapping.push import PushMap
 from planshift.world.babble import babble
 
@@ -59,6 +59,33 @@ def _push_data(rng, n, d_i, d_j, ties=False):
         k = n // 3
         x[k:2 * k], du[k:2 * k], dv[k:2 * k] = x[:k], du[:k], dv[:k]
     return x, du, dv
+
+
+def test_argsort_rows_is_numpys_argsort_ties_zeros_infinities_and_nan_included():
+    rng = np.random.default_rng(5)
+    kinds = set()
+    for _ in range(3000):
+        q, n = int(rng.integers(0, 12)), int(rng.integers(0, 120))
+        e = rng.normal(0.0, 10.0 ** rng.integers(-8, 8), (q, n))
+        kind = int(rng.integers(6))
+        if e.size and kind == 1:    # ties: argsort's order among equals must be kept
+            e = np.round(e / np.abs(e).max(), 1)
+        elif e.size and kind == 2:  # signed zeros (equal to argsort) among negatives
+            e[rng.random(e.shape) < 0.3] = 0.0
+            e[rng.random(e.shape) < 0.3] = -0.0
+        elif e.size and kind == 3:
+            e.flat[rng.integers(e.size)] = np.inf
+            e.flat[rng.integers(e.size)] = -np.inf
+        elif e.size and kind == 4:
+            e.flat[rng.integers(e.size)] = np.nan
+        elif n > 1 and kind == 5:   # neighbours one ulp apart: the keys' value parts collide
+            e[:, 1] = np.nextafter(e[:, 0], np.inf)
+        kinds.add(kind)
+        got, ref = argsort_rows(e), np.argsort(e, axis=1)
+        assert got.dtype == ref.dtype and got.shape == ref.shape and np.array_equal(got, ref), kind
+    assert kinds == set(range(6))
+    wide = np.abs(rng.normal(size=(50, 900)))  # the bandwidth choice's shape: the integer path
+    assert np.array_equal(argsort_rows(wide), np.argsort(wide, axis=1))
 
 
 def test_weighted_median_equals_the_take_along_axis_version():

@@ -87,10 +87,50 @@ def damped_pinv_solve(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarra
     return J.T @ np.linalg.solve(JJ + lam2 * np.eye(JJ.shape[0]), e)
 
 
+_LOW63 = np.int64(0x7FFFFFFFFFFFFFFF)
+
+
+def argsort_rows(e: np.ndarray) -> np.ndarray:
+    """``np.argsort(e, axis=1)``, the same permutation, sorting integers where it can.
+
+    A row whose values are all distinct has one sorting permutation, so any correct sort gives
+    np.argsort's.  Such rows are sorted as int64 keys: the value's bits made order-preserving,
+    the lowest ``bits`` of them replaced by the column (numpy sorts plain integers with SIMD,
+    ~2x faster than its argsort of floats: it was the push map's bandwidth choice's largest
+    part).  A row in which two keys' value parts are equal — a tie, or two values within
+    2^bits ulps — and any array with a NaN are sorted by np.argsort itself, so ties keep its order.
+
+    Parameters
+    ----------
+    e : (Q, N) numbers.
+
+    Returns
+    -------
+    (Q, N) int64 indices, as ``np.argsort(e, axis=1)``.
+    """
+    e = np.asarray(e, float)
+    Q, N = e.shape
+    if N < 2 or Q == 0 or np.isnan(e).any():
+        return np.argsort(e, axis=1)
+    bits = int(N - 1).bit_length()
+    k = (e + 0.0).view(np.int64)  # + 0.0: -0.0 becomes 0.0 (argsort holds them equal); a fresh array
+    k ^= (k >> 63) & _LOW63       # negative values: their magnitude bits reversed, so ints order as floats
+    k >>= bits
+    k <<= bits
+    k |= np.arange(N, dtype=np.int64)
+    k.sort(axis=1)
+    hi = k >> bits
+    tied = (hi[:, 1:] == hi[:, :-1]).any(axis=1)
+    k &= (1 << bits) - 1
+    if tied.any():
+        k[tied] = np.argsort(e[tied], axis=1)
+    return k
+
+
 def weighted_median(e: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Row-wise weighted median of e (Q, N) with weights w (Q, N)."""
     Q, N = e.shape
-    order = np.argsort(e, axis=1)
+    order = argsort_rows(e)
     # flat indices of the sorted entries: one gather of w in sorted order (take_along_axis's),
     # and of e only the one entry per row that is the median (the whole sorted e was gathered)
     order += (np.arange(Q) * N)[:, None]
