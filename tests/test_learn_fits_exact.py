@@ -171,7 +171,8 @@ def test_a_resumed_reach_replay_equals_the_whole_one(paper_model):
     model = Model.from_bytes(paper_model.to_bytes())  # a copy: its discovery takes more steps
     first_db, first = replay_reach(model)
     assert first.start == 0 and first.n == model.discovery.n_steps_
-    _same_db(first_db, paper_model.reach) if not paper_model.reach.stops else None
+    if not paper_model.reach.stops:  # the learn's own database: this replay plus step 6's stops
+        _same_db(first_db, paper_model.reach)
     _observe_log(model.discovery, babble("paper", 400, 11))
     assert model.discovery.n_steps_ > first.n
     whole, _ = replay_reach(model)
