@@ -47,10 +47,11 @@ from planshift.threads import serial_blas
 # points costs O(m^2) per ADMM iteration and O(m^3) per factorisation (set-up, adaptive rho, polish):
 # ~5 ms and ~0.6 s at 1,000 points, ~1 ms and ~0.1 s at 500.  At 1,000 a learn at 4x the default
 # budget solved duals of 800-1,000 points (10-21 s of its ~40 s CPU, paper seeds 0-2), so its cost
-# grew ~5x for 4x the data; the 1x learns of paper seeds 0-9 have at most 245-950 candidates.  Beyond
-# the cap the candidates are merged into weighted cells (svm.core.COMPRESS: every candidate keeps
-# its loss weight).  500 (issue 13) was measured on the tasks at 1x and 4x and on the scene family
-# (bench/README.md, "Learning time", "the working-set cap").
+# grew ~5x for 4x the data.  Most 1x learns stay under 500 (paper seeds 0-9: duals of 157-495 points
+# but for seeds 5 and 7, 524 and 950).  Beyond the cap the candidates are merged into weighted cells
+# (svm.core.COMPRESS: every candidate keeps its loss weight).  500 (issue 13) was measured on the
+# tasks at 1x and 4x, the scene family and the robustness runs (bench/README.md, "Learning time",
+# "the working-set cap 1,000 -> 500").
 LEARN_MAX_POINTS = 500
 
 # What each phase costs, measured on the paper scene with the default budget (learn seeds 0-2,
