@@ -153,11 +153,14 @@ def test_a_mapping_fitted_on_the_same_steps_is_reused_and_any_change_refits():
     assert _group_map(None, y_low_prev, y_low, y_up_prev, y_up).bandwidth_ == first.bandwidth_
 
 
-def _same_db(a, b):
+def _same_db(a, b, ordered=True):
     ma, aa = a.to_arrays()
     mb, ab = b.to_arrays()
     assert ma == mb
-    assert list(a.cells) == list(b.cells)  # and in the same (insertion) order
+    if ordered:
+        assert list(a.cells) == list(b.cells)  # and in the same (insertion) order
+    else:
+        assert sorted(a.cells) == sorted(b.cells)
     assert sorted(aa) == sorted(ab)
     assert all(aa[k].shape == ab[k].shape and aa[k].tobytes() == ab[k].tobytes() for k in aa)
 
@@ -172,7 +175,9 @@ def test_a_resumed_reach_replay_equals_the_whole_one(paper_model):
     first_db, first = replay_reach(model)
     assert first.start == 0 and first.n == model.discovery.n_steps_
     if not paper_model.reach.stops:  # the learn's own database: this replay plus step 6's stops
-        _same_db(first_db, paper_model.reach)
+        # (a worker of the suite that loaded the model from its file holds the cells in the file's
+        # order, not in the replay's insertion order: the same cells and arrays)
+        _same_db(first_db, paper_model.reach, ordered=False)
     _observe_log(model.discovery, babble("paper", 400, 11))
     assert model.discovery.n_steps_ > first.n
     whole, _ = replay_reach(model)
