@@ -61,10 +61,17 @@ class Boundary:
         svm = self.svm
         if not hasattr(svm, "_A"):  # not a fitted BoundarySVM: its own method says what is wrong
             return svm.decision_function(X)
+        return kernel_expansion_cols(svm.scaler_.transform(X), self._svs_by_feature(), svm.dual_coef_,
+                                     svm.sigma_, svm.intercept_)
+
+    def _svs_by_feature(self) -> np.ndarray:
+        """The SVM's expansion points by feature (p, n_sv), contiguous; kept per fit (a refit's
+        new ``_A`` makes a new copy).  F_rows and F_line read them a feature at a time."""
+        A = self.svm._A
         cols = self.__dict__.get("_F_cols")
-        if cols is None or cols[0] is not svm._A:  # the expansion points by feature, kept per fit
-            cols = self._F_cols = (svm._A, np.ascontiguousarray(svm._A.T))
-        return kernel_expansion_cols(svm.scaler_.transform(X), cols[1], svm.dual_coef_, svm.sigma_, svm.intercept_)
+        if cols is None or cols[0] is not A:
+            cols = self._F_cols = (A, np.ascontiguousarray(A.T))
+        return cols[1]
 
     def F_line(self, p0: np.ndarray, n: np.ndarray, rest: np.ndarray):
         """t ↦ F([p0 + t·n; rest]) for a 1-D array t: :meth:`F_rows` of those rows, bit for bit.
@@ -81,10 +88,7 @@ class Boundary:
         if not hasattr(svm, "_A"):  # not a fitted BoundarySVM: F_rows says what is wrong
             return lambda t: self.F_rows(np.column_stack([p0[None, :] + t[:, None] * n[None, :],
                                                           np.tile(rest, (len(t), 1))]))
-        cols = self.__dict__.get("_F_cols")
-        if cols is None or cols[0] is not svm._A:
-            cols = self._F_cols = (svm._A, np.ascontiguousarray(svm._A.T))
-        A, mean, scale, d = cols[1], svm.scaler_.mean, svm.scaler_.scale, len(p0)
+        A, mean, scale, d = self._svs_by_feature(), svm.scaler_.mean, svm.scaler_.scale, len(p0)
         const = []
         for j in range(len(rest)):
             c = (rest[j] - mean[d + j]) / scale[d + j] - A[d + j]
