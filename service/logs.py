@@ -6,7 +6,12 @@ import logging
 import time
 from typing import Any
 
+import orjson
+
 from service.metrics import log_extra
+
+#: numpy scalars and arrays as numbers; a key that is not a string as its text (as ``json.dumps`` does)
+_ORJSON = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
 
 class JsonFormatter(logging.Formatter):
@@ -21,7 +26,11 @@ class JsonFormatter(logging.Formatter):
         out.update(log_extra(record))
         if record.exc_info:
             out["exc"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str)
+        # orjson: an access-log line was ~20 us of the stdlib's encoder, on every request (issue 13)
+        try:
+            return orjson.dumps(out, default=str, option=_ORJSON).decode()
+        except (TypeError, orjson.JSONEncodeError):  # e.g. an int beyond 64 bits: the stdlib writes it
+            return json.dumps(out, default=str)
 
 
 def config(level: str = "INFO", fmt: str = "json") -> dict[str, Any]:

@@ -196,7 +196,11 @@ class RequestMiddleware:
             )
 
 
+#: a plain record's own attributes: what is left of a record's ``__dict__`` is its ``extra=``
+_RECORD_FIELDS = frozenset(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {
+    "message", "asctime", "taskName", "color_message"}
+
+
 def log_extra(record: logging.LogRecord) -> dict[str, Any]:
     """The ``extra=`` fields of a record (for the JSON formatter)."""
-    skip = set(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {"message", "asctime", "taskName", "color_message"}
-    return {k: v for k, v in record.__dict__.items() if k not in skip}
+    return {k: v for k, v in record.__dict__.items() if k not in _RECORD_FIELDS}
