@@ -7,7 +7,9 @@
 * the via point's candidate search solves the middle candidate's push first and stops there when the
   hand can follow it, answering exactly what the full search over every candidate answers;
 * a loaded model carries the planner's per-model caches (so its first plan builds nothing), and a
-  push map read back from a file is the map that was written (its kernel width is not chosen again).
+  push map read back from a file is the map that was written (its kernel width is not chosen again);
+* an object's polygon, kept at q = 0 and moved with the object, is the polygon computed where the
+  object is, and a refit of the contacts gives the new contacts' polygon.
 """
 from __future__ import annotations
 
@@ -96,6 +98,7 @@ def test_a_loaded_model_carries_the_planners_caches(paper_model):
         b = m.boundary_between(0, h)
         cached = getattr(b, "_free_hand", None)
         assert cached is not None and cached[0] is m.map_between(0, h)
+        assert set(b.__dict__.get("_polygon_at_zero", {})) == {False, True}  # object_polygon's, both kinds
 
 
 def test_a_push_map_read_back_is_the_map_written():
@@ -417,8 +420,52 @@ def test_the_object_polygon_with_the_planners_quantiles_is_numpys(paper_model, m
 
     y = World(paper_model.scene).reset(seed=3).y
     b = paper_model.boundary_between(0, 1)
-    fast = [approach.object_polygon(paper_model, b, y, certain=c) for c in (True, False)]
+    # the polygon itself, not object_polygon's cache of it (which would answer both calls)
+    fast = [approach._object_polygon(paper_model, b, y, certain=c) for c in (True, False)]
     monkeypatch.setattr(approach, "median", lambda x: float(np.median(x)))
     monkeypatch.setattr(approach, "percentiles", lambda x, qs: [float(np.percentile(x, q)) for q in qs])
-    slow = [approach.object_polygon(paper_model, b, y, certain=c) for c in (True, False)]
+    slow = [approach._object_polygon(paper_model, b, y, certain=c) for c in (True, False)]
     assert all(np.array_equal(f, s) for f, s in zip(fast, slow))
+
+
+def test_the_object_polygon_is_the_one_at_q_zero_moved_with_the_object(paper_model):
+    """object_polygon keeps the polygon at q = 0 and moves it by follow_ @ q: the polygon computed
+    at each q (contacts and free hand positions moved there), to rounding, certain or not."""
+    import planshift.planning.approach as approach
+    from planshift.learning.model import Model
+
+    m = Model.from_bytes(paper_model.to_bytes())
+    rng = np.random.default_rng(5)
+    for h in m.pushed_by(0):
+        b = m.boundary_between(0, h)
+        lo, hi = np.min(b.contact_x[:, 2:], axis=0), np.max(b.contact_x[:, 2:], axis=0)
+        for _ in range(10):
+            y = np.zeros(4)
+            y[b.pushed_cols] = rng.uniform(lo - 0.2, hi + 0.2)
+            for c in (True, False):
+                moved, direct = approach.object_polygon(m, b, y, certain=c), approach._object_polygon(m, b, y, certain=c)
+                assert np.max(np.abs(moved - direct)) < 1e-12, (h, y, c)
+
+
+def test_the_object_polygon_follows_a_refit_of_the_contacts(paper_model):
+    """The kept polygon belongs to the arrays it was made from: contacts set anew (set_contacts makes
+    new arrays) give the polygon of the new contacts."""
+    import planshift.planning.approach as approach
+    from planshift.learning.model import Model
+
+    m = Model.from_bytes(paper_model.to_bytes())
+    b = m.boundary_between(0, 1)
+    y = np.zeros(4)
+    y[b.pushed_cols] = np.median(b.contact_x[:, 2:], axis=0)
+    before = approach.object_polygon(m, b, y, certain=True)
+    # the same pushes seen 0.1 further along the hand's x: the object is wider by that on one side
+    y_prev = np.zeros((len(b.contact_x), 4))
+    y_now = y_prev.copy()
+    y_now[:, b.pusher_cols] = b.contact_x[:, :2] + [0.1, 0.0]
+    y_now[:, b.pushed_cols] = b.contact_x[:, 2:]
+    y_prev[:, b.pusher_cols] = y_now[:, b.pusher_cols] - b.contact_du
+    y_prev[:, b.pushed_cols] = y_now[:, b.pushed_cols] - b.contact_dv
+    b.set_contacts(y_prev, y_now)
+    after = approach.object_polygon(m, b, y, certain=True)
+    assert np.max(np.abs(after - before)) > 0.01
+    assert np.max(np.abs(after - approach._object_polygon(m, b, y, certain=True))) < 1e-12

@@ -201,7 +201,8 @@ class Model:
         They are the hand's reach (a sample of the observed joint range through the learned
         kinematics and its KD-tree, :func:`planshift.learning.reach_chain.hand_reach`) and, for
         every object the hand pushes, the hand positions seen moving freely beside it
-        (:func:`planshift.planning.approach.free_hand_base`).  :meth:`from_bytes` (and so
+        (:func:`planshift.planning.approach.free_hand_base`) and the object's polygon at q = 0,
+        which :func:`planshift.planning.approach.object_polygon` moves to where the object is.  :meth:`from_bytes` (and so
         :meth:`load`) calls it; a model straight from ``learn`` builds them on first use.
 
         Returns
@@ -209,17 +210,21 @@ class Model:
         self
         """
         from planshift.learning.reach_chain import hand_reach
-        from planshift.planning.approach import free_hand_base
+        from planshift.planning.approach import free_hand_base, object_polygon
 
         if self.kin is not None and getattr(self.kin, "theta_min_", None) is not None:
             hr = hand_reach(self)
             # one solve: the KD-tree query and the Gauss–Newton path have first-call costs in the
             # process (~10 ms measured on a plan after load), which belong to loading, not planning
             hr.solve_many(hr.points[:1])
+        y = np.zeros(len(self.discovery.noise_)) if getattr(self.discovery, "noise_", None) is not None else None
         for h in self.pushed_by(0):
             b = self.boundary_between(0, h)
             if b is not None and self.map_between(0, h) is not None:
                 free_hand_base(self, b)
+                if y is not None and b.contact_x is not None and len(b.contact_x):
+                    for certain in (False, True):  # the polygons at q = 0 (object_polygon's cache)
+                        object_polygon(self, b, y, certain=certain)
         return self
 
     def save(self, path) -> None:

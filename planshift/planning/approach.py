@@ -33,7 +33,33 @@ def object_disc(model, b, y: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndarray:
-    """Where the hand's centre cannot go without touching the object: a rectangle (4, 2), CCW.
+    """Where the hand's centre cannot go without touching the object: a rectangle (4, 2), CCW
+    (:func:`_object_polygon`), moved to the object's present value.
+
+    Every point the polygon is made of -- the contacts (:meth:`Boundary.contacts_now`) and the free
+    hand positions (:func:`_free_hand`) -- is carried with the object by the same ``follow_ @ q``:
+    so the polygon at ``q`` is the one at ``q = 0`` moved by ``follow_ @ q`` (medians and
+    percentiles of shifted data are the shifted ones, equal to rounding).  That one is computed
+    once per boundary, mapping and data, not at every call: the planner asks for it a few times a
+    plan, and it was ~30 % of a hand plan's CPU (two sorts over every contact and free position).
+    """
+    gmap = model.map_between(b.pusher, b.pushed)
+    follow = getattr(gmap, "follow_", None)
+    if follow is None or b.contact_x is None:
+        return _object_polygon(model, b, y, certain=certain)
+    # the entry remembers the very arrays it was made from: refits make new ones, never edit them
+    base = free_hand_base(model, b)
+    made = (gmap, follow, b.contact_x, b.contact_dv, base)
+    cache = b.__dict__.setdefault("_polygon_at_zero", {})
+    hit = cache.get(certain)
+    if hit is None or any(u is not v for u, v in zip(hit[0], made)):
+        hit = cache[certain] = (made, _object_polygon(model, b, np.zeros(len(y)), certain=certain))
+    q = np.asarray(y, float)[b.pushed_cols]
+    return hit[1] + follow @ q
+
+
+def _object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndarray:
+    """Where the hand's centre cannot go without touching the object, at ``y``: a rectangle (4, 2), CCW.
 
     The observed contacts, moved to the object's present position, are hand centres
     touching it: the object grown by the hand covers them.  The hand-alone observations
