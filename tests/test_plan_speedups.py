@@ -99,6 +99,11 @@ def test_a_loaded_model_carries_the_planners_caches(paper_model):
         cached = getattr(b, "_free_hand", None)
         assert cached is not None and cached[0] is m.map_between(0, h)
         assert set(b.__dict__.get("_polygon_at_zero", {})) == {False, True}  # object_polygon's, both kinds
+    from planshift.learning.reach import parse_key
+    from planshift.planning.planner import _CELLS_CAT
+
+    for tau in {parse_key(k)[0] for k in m.reach.cells}:  # each τ's cells concatenated
+        assert tuple(id(pts) for _, pts in m.reach.cells_of(tau)) in _CELLS_CAT, tau
 
 
 def test_a_push_map_read_back_is_the_map_written():

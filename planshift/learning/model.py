@@ -202,7 +202,9 @@ class Model:
         kinematics and its KD-tree, :func:`planshift.learning.reach_chain.hand_reach`) and, for
         every object the hand pushes, the hand positions seen moving freely beside it
         (:func:`planshift.planning.approach.free_hand_base`) and the object's polygon at q = 0,
-        which :func:`planshift.planning.approach.object_polygon` moves to where the object is.  :meth:`from_bytes` (and so
+        which :func:`planshift.planning.approach.object_polygon` moves to where the object is; and each
+        transition sequence's reach cells concatenated (:func:`planshift.planning.planner._concatenated`;
+        the hand's cell alone was ~0.13 ms of a loaded model's first hand plan).  :meth:`from_bytes` (and so
         :meth:`load`) calls it; a model straight from ``learn`` builds them on first use.
 
         Returns
@@ -210,13 +212,18 @@ class Model:
         self
         """
         from planshift.learning.reach_chain import hand_reach
+        from planshift.learning.reach import parse_key
         from planshift.planning.approach import free_hand_base, object_polygon
+        from planshift.planning.planner import _CELLS_CAT_MAX, _concatenated
 
         if self.kin is not None and getattr(self.kin, "theta_min_", None) is not None:
             hr = hand_reach(self)
             # one solve: the KD-tree query and the Gauss–Newton path have first-call costs in the
             # process (~10 ms measured on a plan after load), which belong to loading, not planning
             hr.solve_many(hr.points[:1])
+        # each transition sequence's reach cells in one array (the planner's nearest-cell distance)
+        for tau in sorted({parse_key(k)[0] for k in self.reach.cells})[:_CELLS_CAT_MAX // 2]:
+            _concatenated([pts for _, pts in self.reach.cells_of(tau)])
         y = np.zeros(len(self.discovery.noise_)) if getattr(self.discovery, "noise_", None) is not None else None
         for h in self.pushed_by(0):
             b = self.boundary_between(0, h)
