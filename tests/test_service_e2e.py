@@ -118,7 +118,14 @@ def test_learning_job_reports_progress_and_yields_a_model(learned, http):
     assert jobs[-1]["state"] == "succeeded", jobs[-1]
     progress = [j["progress"] for j in jobs]
     assert progress == sorted(progress) and progress[-1] == 1.0
-    assert {"babble", "fit"} <= {j["stage"] for j in jobs}
+    # the job says which phase it is in: the protocol's own names only, and at least one phase seen
+    # while it ran.  Which phases a poll every 0.25 s catches depends on the machine: the queue
+    # form's 300-step babble takes ~30 ms on a fast one (the phases' order and fractions, as the
+    # protocol reports them in process, are test_cli_newcomer's)
+    stages = {j["stage"] for j in jobs}
+    phases = {"babble", "fit", "explore2", "explore3", "reach", "frontier"}
+    assert stages <= phases | {"queued", "starting", "done", None}, sorted(map(str, stages))
+    assert stages & phases, stages
     m = http.get(f"/v1/models/{info['model_id']}").json()
     assert m["state"] == "ready" and m["n_observations"] == 4 and m["n_joints"] == 2
     assert m["summary"]["groups"][0] == [0, 1] and len(m["summary"]["groups"]) >= 2
