@@ -8,17 +8,18 @@
 Starts the real service (``python -m service`` under uvicorn) on a free loopback port, learns one
 model through the API (unless ``--model-id`` is given), and for each client count of ``--clients``
 runs that many threads, each with its own keep-alive connection, sending ``POST
-/v1/models/{id}/plans`` back to back for ``--duration`` seconds — first against the service, then
+/v1/models/{id}/plans`` back to back for ``--duration`` seconds in all — against the service and
 against the **floor** (``bench/floor_app.py``: a minimal FastAPI app with that one POST route under
-the same uvicorn settings, doing no work) with the same client loop, in the same run.  Each thread
-sends ``--warm`` requests before the clock starts (connection set-up, first imports, the model's
-first use are not throughput).  The start states are the world's reset states for seeds 0..15, the
+the same uvicorn settings, doing no work) with the same client loop, in the same run, alternating
+``--rounds`` windows of each (default 5 of 2 s), so that the machine's drift during the run falls on
+both.  Before the first window each thread sends ``--warm`` requests (connection set-up, first
+imports, the model's first use are not throughput).  The start states are the world's reset states for seeds 0..15, the
 targets the paper's Task 1 (hand to [1.3, 0.6]) and Task 2 (box to 0.5).
 
 Prints one JSON line per client count: for the service and the floor ``requests``, ``errors``
 (anything but 201), ``rps``, ``p50_ms``, ``p99_ms``, ``cpu_s`` (the server process's CPU time
-over the window) beside ``duration_s``, and the ratios ``rps_ratio`` (service / floor) and
-``p99_ratio``.  Then one line with the **first-request latencies** on their own:
+over the windows) beside ``duration_s``, and the ratios ``rps_ratio`` (service / floor) and
+``p99_ratio``, with ``rps_ratio_rounds``, each window pair's own ratio.  Then one line with the **first-request latencies** on their own:
 ``first_plan_after_ready_ms`` (the first plan the moment the learn job reports success) and
 ``first_plan_after_restart_ms`` (the first plan after the service is stopped and started again on
 the same data), each with the server's CPU time for it (``*_cpu_ms``), beside the warm p50 and CPU
@@ -105,7 +106,8 @@ def first_plan_ms(url: str, model_id: str, pid: int | None = None) -> tuple[floa
     return round(ms, 2), cpu
 
 
-def run_load(url: str | list[str], model_id: str, clients: int, duration: float, warm: int = 0) -> dict:
+def run_load(url: str | list[str], model_id: str, clients: int, duration: float, warm: int = 0,
+             keep_latencies: bool = False) -> dict:
     states = start_states()
     latencies: list[list[float]] = [[] for _ in range(clients)]
     statuses: list[Counter] = [Counter() for _ in range(clients)]
@@ -157,6 +159,7 @@ def run_load(url: str | list[str], model_id: str, clients: int, duration: float,
         "clients": clients,
         "duration_s": round(elapsed, 2),
         "statuses": dict(sorted(total.items())),
+        **({"_latencies_ms": lat} if keep_latencies else {}),
     }
 
 
@@ -298,7 +301,7 @@ def timed_load(url: str, pid: int | None, model_id: str, clients: int, duration:
     # removed by measuring it on its own first
     res = run_load(url, model_id, clients, min(1.0, duration), warm=warm) if warm else None
     mark("0")
-    out = run_load(url, model_id, clients, duration)
+    out = run_load(url, model_id, clients, duration, keep_latencies=True)  # against_floor merges windows
     mark("1")
     out["cpu_s"] = round(cpu["1"] - cpu["0"], 2) if pid else None
     out["cpu_ms_per_request"] = round(1e3 * out["cpu_s"] / out["requests"], 3) if pid and out["requests"] else None
@@ -306,14 +309,42 @@ def timed_load(url: str, pid: int | None, model_id: str, clients: int, duration:
     return out
 
 
+def merged(rounds: list[dict]) -> dict:
+    """One load figure of several windows of the same server: requests over their summed time, the
+    percentiles of every latency, the CPU summed."""
+    lat = np.concatenate([r.pop("_latencies_ms") for r in rounds])
+    n, elapsed = sum(r["requests"] for r in rounds), sum(r["duration_s"] for r in rounds)
+    statuses: Counter = Counter()
+    for r in rounds:
+        statuses.update(r["statuses"])
+    cpu = None if any(r["cpu_s"] is None for r in rounds) else round(sum(r["cpu_s"] for r in rounds), 2)
+    return {"requests": n, "errors": sum(r["errors"] for r in rounds), "rps": round(n / elapsed, 2) if elapsed else 0.0,
+            "p50_ms": round(float(np.percentile(lat, 50)), 2) if n else None,
+            "p99_ms": round(float(np.percentile(lat, 99)), 2) if n else None,
+            "clients": rounds[0]["clients"], "duration_s": round(elapsed, 2), "statuses": dict(sorted(statuses.items())),
+            "cpu_s": cpu, "cpu_ms_per_request": round(1e3 * cpu / n, 3) if cpu is not None and n else None,
+            "warm_requests": rounds[0]["warm_requests"]}
+
+
 def against_floor(a: argparse.Namespace, srv: LiveServer, model_id: str) -> list[dict]:
-    """For each client count: the service, then the floor, the same client loop; their ratios."""
+    """For each client count: the service and the floor, the same client loop, in ``--rounds``
+    alternating windows of ``--duration / --rounds`` seconds each; their ratios.
+
+    Alternating: the machine's speed drifts (another tenant, the clock), and two back-to-back 10 s
+    runs put that drift into the ratio -- on a shared 2-core host the 1-client ratio moved by +-0.1
+    between runs that way.  ``rps_ratio_rounds`` is each window pair's ratio."""
     lines = []
     with FloorServer() as floor:
+        fpid = floor.proc.pid if floor.proc else None
         for n in a.clients:
-            svc = timed_load(srv.url, srv.pid, model_id, n, a.duration, a.warm)
-            flo = timed_load(floor.url, floor.proc.pid if floor.proc else None, model_id, n, a.duration, a.warm)
-            line = {"clients": n, "service": svc, "floor": flo,
+            pairs = []
+            for k in range(a.rounds):
+                warm = a.warm if k == 0 else 0  # the connections and first uses are warmed once
+                pairs.append((timed_load(srv.url, srv.pid, model_id, n, a.duration / a.rounds, warm),
+                              timed_load(floor.url, fpid, model_id, n, a.duration / a.rounds, warm)))
+            per_round = [round(s["rps"] / f["rps"], 3) if f["rps"] else None for s, f in pairs]
+            svc, flo = merged([s for s, _ in pairs]), merged([f for _, f in pairs])
+            line = {"clients": n, "service": svc, "floor": flo, "rounds": a.rounds, "rps_ratio_rounds": per_round,
                     "rps_ratio": round(svc["rps"] / flo["rps"], 3) if flo["rps"] else None,
                     "p50_ratio": round(svc["p50_ms"] / flo["p50_ms"], 3) if flo["p50_ms"] else None,
                     "p99_ratio": round(svc["p99_ms"] / flo["p99_ms"], 3) if flo["p99_ms"] else None,
@@ -327,6 +358,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--clients", default="1,8", help="client counts, comma-separated (default 1,8)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds of load per run (bounded)")
+    p.add_argument("--rounds", type=int, default=5,
+                   help="alternating service/floor windows per client count, sharing --duration (default 5)")
     p.add_argument("--warm", type=int, default=10, help="requests per client before the clock starts (default 10)")
     p.add_argument("--data-dir", default=None, help="serve this data directory (default: a temporary one)")
     p.add_argument("--model-id", default=None, help="plan with this ready model instead of learning one")
@@ -336,6 +369,8 @@ def main() -> None:
     a = p.parse_args()
     if not 0 < a.duration <= 600:
         raise SystemExit("--duration must be in (0, 600] seconds")
+    if not 1 <= a.rounds <= 100:
+        raise SystemExit("--rounds must be in [1, 100]")
     try:
         a.clients = [int(c) for c in str(a.clients).split(",") if c]
     except ValueError:
