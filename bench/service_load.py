@@ -13,13 +13,14 @@ against the **floor** (``bench/floor_app.py``: a minimal FastAPI app with that o
 the same uvicorn settings, doing no work) with the same client loop, in the same run, alternating
 ``--rounds`` windows of each (default 5 of 2 s), so that the machine's drift during the run falls on
 both.  Before the first window each thread sends ``--warm`` requests (connection set-up, first
-imports, the model's first use are not throughput).  The start states are the world's reset states for seeds 0..15, the
-targets the paper's Task 1 (hand to [1.3, 0.6]) and Task 2 (box to 0.5).
+imports, the model's first use are not throughput).  The start states are the world's reset states
+for seeds 0..15, the targets the paper's Task 1 (hand to [1.3, 0.6]) and Task 2 (box to 0.5).
 
 Prints one JSON line per client count: for the service and the floor ``requests``, ``errors``
 (anything but 201), ``rps``, ``p50_ms``, ``p99_ms``, ``cpu_s`` (the server process's CPU time
 over the windows) beside ``duration_s``, and the ratios ``rps_ratio`` (service / floor) and
-``p99_ratio``, with ``rps_ratio_rounds``, each window pair's own ratio.  Then one line with the **first-request latencies** on their own:
+``p99_ratio``, with ``rps_ratio_rounds``, each window pair's own ratio.  Then one line with the
+**first-request latencies** on their own:
 ``first_plan_after_ready_ms`` (the first plan the moment the learn job reports success) and
 ``first_plan_after_restart_ms`` (the first plan after the service is stopped and started again on
 the same data), each with the server's CPU time for it (``*_cpu_ms``), beside the warm p50 and CPU
@@ -149,17 +150,21 @@ def run_load(url: str | list[str], model_id: str, clients: int, duration: float,
     total = Counter()
     for s in statuses:
         total.update(s)
-    n = int(lat.size)
+    return {**figures(lat, total, elapsed, clients), **({"_latencies_ms": lat} if keep_latencies else {})}
+
+
+def figures(lat_ms: np.ndarray, statuses: Counter, elapsed: float, clients: int) -> dict:
+    """requests, errors (anything but 201), rps and the latency percentiles of one load."""
+    n = int(lat_ms.size)
     return {
         "requests": n,
-        "errors": n - total.get("201", 0),
-        "rps": round(n / elapsed, 2),
-        "p50_ms": round(float(np.percentile(lat, 50)), 2) if n else None,
-        "p99_ms": round(float(np.percentile(lat, 99)), 2) if n else None,
+        "errors": n - statuses.get("201", 0),
+        "rps": round(n / elapsed, 2) if elapsed else 0.0,
+        "p50_ms": round(float(np.percentile(lat_ms, 50)), 2) if n else None,
+        "p99_ms": round(float(np.percentile(lat_ms, 99)), 2) if n else None,
         "clients": clients,
         "duration_s": round(elapsed, 2),
-        "statuses": dict(sorted(total.items())),
-        **({"_latencies_ms": lat} if keep_latencies else {}),
+        "statuses": dict(sorted(statuses.items())),
     }
 
 
@@ -313,16 +318,13 @@ def merged(rounds: list[dict]) -> dict:
     """One load figure of several windows of the same server: requests over their summed time, the
     percentiles of every latency, the CPU summed."""
     lat = np.concatenate([r.pop("_latencies_ms") for r in rounds])
-    n, elapsed = sum(r["requests"] for r in rounds), sum(r["duration_s"] for r in rounds)
     statuses: Counter = Counter()
     for r in rounds:
         statuses.update(r["statuses"])
+    out = figures(lat, statuses, sum(r["duration_s"] for r in rounds), rounds[0]["clients"])
     cpu = None if any(r["cpu_s"] is None for r in rounds) else round(sum(r["cpu_s"] for r in rounds), 2)
-    return {"requests": n, "errors": sum(r["errors"] for r in rounds), "rps": round(n / elapsed, 2) if elapsed else 0.0,
-            "p50_ms": round(float(np.percentile(lat, 50)), 2) if n else None,
-            "p99_ms": round(float(np.percentile(lat, 99)), 2) if n else None,
-            "clients": rounds[0]["clients"], "duration_s": round(elapsed, 2), "statuses": dict(sorted(statuses.items())),
-            "cpu_s": cpu, "cpu_ms_per_request": round(1e3 * cpu / n, 3) if cpu is not None and n else None,
+    n = out["requests"]
+    return {**out, "cpu_s": cpu, "cpu_ms_per_request": round(1e3 * cpu / n, 3) if cpu is not None and n else None,
             "warm_requests": rounds[0]["warm_requests"]}
 
 
