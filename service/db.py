@@ -13,8 +13,10 @@ take a transaction-level advisory lock (:func:`serialize`).
 from __future__ import annotations
 
 import errno
+import os
 import sqlite3
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -96,6 +98,7 @@ PG_LOCK_LOCAL_RUNNER = 0x706C_616E_7368_0003
 
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000  # how long a SQLite write waits for another's lock (sqlite3's ``timeout``)
+CHECKPOINT_TRIES = 20  # RESTART tries, a millisecond apart, of one WalCheckpointer checkpoint
 
 
 def normalise_url(url: str) -> str:
@@ -272,37 +275,46 @@ class WalCheckpointer:
     SQLite checkpoints inside the commit that takes the WAL past ``wal_autocheckpoint`` pages: the
     copy into the database file and its fsyncs stalled 8 of ~1,500 plan commits by 11-115 ms under
     8 clients (issue 13) -- on the event loop, every request waits.  Here half that threshold is
-    kept by counting commits: every ``wal_autocheckpoint / frames per commit / 2`` of them (the frames
-    per commit measured by each checkpoint, from the WAL frames it reports), one RESTART checkpoint
-    runs on a pooled connection in a daemon thread (never two at a time).  RESTART, not PASSIVE: it
-    holds off writers while it copies, so the next writer starts the WAL from its beginning (a
-    PASSIVE one overlapping a commit leaves the WAL to grow on); an inline write meanwhile finds the
-    lock taken and goes to the thread pool (:class:`SQLiteBusy`), so the loop still never waits.  A
-    checkpoint that fails (busy, short of space) is left to the next one and to SQLite's own
+    kept by counting commits: every ``wal_autocheckpoint / frames per commit / 2`` of them, one
+    RESTART checkpoint runs on a pooled connection in a daemon thread (never two at a time).  RESTART,
+    not PASSIVE: it holds off writers while it copies, so the next writer starts the WAL from its
+    beginning (a PASSIVE one overlapping a commit leaves the WAL to grow on); an inline write meanwhile
+    finds the lock taken and goes to the thread pool (:class:`SQLiteBusy`), so the loop still never
+    waits.  A checkpoint that fails (busy, short of space) is left to the next one and to SQLite's own
     auto-checkpoint, which every commit keeps: running ahead of it, this thread leaves the commits
     seldom a WAL to copy.  Skipping the commits' auto-checkpoint altogether let the WAL grow
-    without bound on a busy machine (a RESTART that never found the write lock free: 15-20 MB after
-    1,500 commits in ``test_service_plan_inline`` under CPU contention, 8 MB being the bound).
+    without bound on a busy machine (15-20 MB after 1,500 commits in ``test_service_plan_inline``
+    under CPU contention, 8 MB being the bound).
+
+    The frames per commit are measured by a checkpoint's first try after one that reset the WAL:
+    the WAL's frames it reports are those of the commits counted since that reset.  Measured by its
+    last try, which can follow a reset by an earlier try (one that copied the whole WAL as a PASSIVE
+    one lets the next writer restart it), or counting the commits from when the thread was asked
+    for, ~20 commits "wrote" 6 frames and the next checkpoint came 1,800 commits later: the WAL was
+    left to the commits' auto-checkpoint, on the loop.
     """
 
     def __init__(self, engine: Callable[[], Engine | None]) -> None:
         self.engine = engine  # the store's engine while it is open, else None
-        self.commits = 0
-        self.every = 1  # until the first checkpoint has measured the frames a commit writes
+        self.commits = 0  # since the last checkpoint ended: it asks for the next one
+        self.total = 0  # every commit counted: the frames per commit are measured on it
+        self.every = 1  # until a checkpoint has measured the frames a commit writes
         self.running = False
         self.done = 0  # checkpoints finished (tests)
+        self._reset_at: int | None = None  # ``total`` when a checkpoint last reset the WAL
         self._lock = threading.Lock()
 
     def committed(self) -> None:
         with self._lock:
             self.commits += 1
+            self.total += 1
             if self.running or self.commits < self.every:
                 return
-            self.running, commits, self.commits = True, self.commits, 0
-        threading.Thread(target=self._run, args=(commits,), name="planshift-wal-checkpoint", daemon=True).start()
+            self.running = True
+        threading.Thread(target=self._run, name="planshift-wal-checkpoint", daemon=True).start()
 
-    def _run(self, commits: int) -> None:
-        every = None
+    def _run(self) -> None:
+        pages, first, reset_at = 0, None, None
         try:
             engine = self.engine()
             if engine is not None:  # else the store was closed meanwhile
@@ -310,18 +322,69 @@ class WalCheckpointer:
                 try:
                     conn = fairy.driver_connection
                     pages = conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0]
-                    _, frames, _ = conn.execute("PRAGMA wal_checkpoint(RESTART)").fetchone()
+                    first, reset_at = self._checkpoint(conn)
                 finally:
                     fairy.close()
-                if frames > 0 and pages > 0:
-                    every = max(1, int(pages * commits / frames) // 2)  # ahead of the auto-checkpoint
         except Exception:  # noqa: BLE001 - best effort: the next commits try again
             pass
         with self._lock:
-            if every is not None:
-                self.every = every
+            if first is not None and self._reset_at is not None and pages > 0:
+                total, frames = first
+                if total > self._reset_at and frames > 0:
+                    # at most half the auto-checkpoint's pages: a commit writes at least one frame
+                    every = int(pages * (total - self._reset_at) / frames) // 2
+                    self.every = min(max(1, every), max(1, pages // 2))
+            self._reset_at = reset_at
+            self.commits = 0
             self.running = False
             self.done += 1
+
+    def _checkpoint(self, conn: sqlite3.Connection) -> tuple[tuple[int, int], int | None]:
+        """RESTART checkpoints that never wait on a lock, until one resets the WAL.
+
+        Returns the commits counted and the WAL's frames at the first try, and the commits counted
+        when one reset the WAL (None if none did).
+
+        Left to SQLite's busy handler, the RESTART waited for the write lock while the loop's commits
+        kept taking it (its probes back off to 100 ms apart), for up to 200 ms and 1,200 commits,
+        holding the checkpoint lock all the while: the commits' own auto-checkpoint could not run, and
+        the WAL grew to 4,700 frames here and 3,200 (13 MB) in CI, the bound being 2,000.  Here each
+        try gives up at once (running as a PASSIVE one: it copies what it can) and the next comes a
+        millisecond later, between two commits; after the last try the commits' auto-checkpoint is
+        left to run.
+        """
+        first, reset_at = None, None
+        conn.execute("PRAGMA busy_timeout=0")
+        try:
+            for _ in range(CHECKPOINT_TRIES):
+                total = self.total  # before the RESTART reads the WAL's frames: never fewer commits
+                busy, frames, _ = conn.execute("PRAGMA wal_checkpoint(RESTART)").fetchone()
+                first = first or (total, int(frames))
+                if not busy:
+                    reset_at = self.total  # after: the commits since are in the new WAL
+                    break
+                time.sleep(0.001)
+            if _wal_size(conn) > _wal_size_limit(conn):
+                # a burst the checkpoints fell behind grew the file; SQLite would cut it back only at
+                # the next write after a reset, which an idle service may never make
+                conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        finally:
+            conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        return first, reset_at
+
+
+def _wal_size(conn: sqlite3.Connection) -> int:
+    """The bytes of the main database's WAL file (0 if there is none)."""
+    path = conn.execute("PRAGMA database_list").fetchone()[2]
+    try:
+        return os.path.getsize(f"{path}-wal")
+    except OSError:
+        return 0
+
+
+def _wal_size_limit(conn: sqlite3.Connection) -> int:
+    limit = conn.execute("PRAGMA journal_size_limit").fetchone()[0]
+    return limit if limit >= 0 else 1 << 62
 
 
 def serialize(conn: Connection) -> None:

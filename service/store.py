@@ -434,8 +434,9 @@ class Store:
                 self._write_failed(exc)
                 raise
             self._write_went_through()
-            if not wait:
-                self.checkpointer.committed()  # a thread checkpoints ahead of the loop's commits
+            # a thread checkpoints ahead of the loop's commits; the pool's count too, as their frames
+            # are in the WAL it measures frames per commit by
+            self.checkpointer.committed()
         else:
             with self._tx(redoable=True) as c:
                 inserted = c.execute(_PLAN_INSERT[sha256 is not None], values).first() is not None

@@ -6,7 +6,9 @@
   plan, with SQLite's write lock held by another connection it does not wait for it (and stores
   nothing until the rest is run), and a refusal is answered as :meth:`create_plan` answers it;
 * :class:`service.db.WalCheckpointer` checkpoints in a thread ahead of the commits' own
-  auto-checkpoint: the WAL stays within twice SQLite's threshold, on a busy machine too.
+  auto-checkpoint: the WAL stays within twice SQLite's threshold, on a busy machine too; its
+  checkpoint never waits for a writer's lock, measures the frames a commit writes from a reset, and
+  truncates a WAL a burst grew past the limit.
 
 Real SQLite, the real paper model, real threads.
 """
@@ -135,25 +137,102 @@ def test_a_model_whose_plans_are_slow_is_planned_in_the_pool_until_they_are_fast
     assert other.get_plan(rest.id) == rest
 
 
+def _wal_bound(s) -> int:
+    """Twice SQLite's auto-checkpoint threshold, in bytes of WAL frames."""
+    frame = 24 + s._wal.conn.cursor().execute("PRAGMA page_size").fetchone()[0]
+    pages = s._wal.conn.cursor().execute("PRAGMA wal_autocheckpoint").fetchone()[0]
+    return 2 * pages * frame
+
+
+def _plan_row(s, row, wait=False) -> None:
+    s.create_plan(model_id=row.id, request={"target": {}}, plan={"feasible": True}, sha256=row.sha256, wait=wait)
+
+
 def test_inline_commits_are_checkpointed_in_a_thread_and_the_wal_stays_bounded(tmp_path):
     s = st.Store(tmp_path / "d").open()
+    wal = tmp_path / "d" / "planshift.sqlite3-wal"
     try:
         row = _stored_model(s, b"a model's bytes")
+        largest = 0
         for _ in range(1500):
             for wait in (False, True):  # as the plan route does: the thread pool's write waits
                 try:
-                    s.create_plan(model_id=row.id, request={"target": {}}, plan={"feasible": True},
-                                  sha256=row.sha256, wait=wait)
+                    _plan_row(s, row, wait)
                     break
                 except db.SQLiteBusy:  # a checkpoint holds the write lock
                     pass
+            largest = max(largest, os.path.getsize(wal))
         deadline = time.monotonic() + 30
         while s.checkpointer.running and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert s.checkpointer.done >= 2
-        # ~3 WAL frames a plan row: 1,500 of them would be ~4,500 frames without a checkpoint
-        frame = 24 + s._wal.conn.cursor().execute("PRAGMA page_size").fetchone()[0]
-        pages = s._wal.conn.cursor().execute("PRAGMA wal_autocheckpoint").fetchone()[0]
-        assert os.path.getsize(tmp_path / "d" / "planshift.sqlite3-wal") <= 2 * pages * frame
+        # ~3.6 WAL frames a plan row: 1,500 of them would be ~5,400 frames without a checkpoint; the
+        # thread runs one at half the auto-checkpoint's 1,000 (every ~140 commits)
+        assert s.checkpointer.done >= 4
+        assert largest <= _wal_bound(s)  # during the burst, not only after it
     finally:
+        s.close()
+
+
+def test_a_checkpoint_does_not_wait_for_a_writer_that_holds_the_lock(tmp_path):
+    """Waiting for the write lock, a RESTART holds SQLite's checkpoint lock, and the commits' own
+    auto-checkpoint cannot run meanwhile: the WAL grew to 13 MB in CI.  The thread's checkpoint gives
+    up after its tries, and says it did not reset the WAL."""
+    s = st.Store(tmp_path / "d").open()
+    writer = sqlite3.connect(tmp_path / "d" / "planshift.sqlite3", isolation_level=None)
+    try:
+        row = _stored_model(s, b"a model's bytes")
+        _plan_row(s, row)
+        while s.checkpointer.running:
+            time.sleep(0.01)
+        writer.execute("BEGIN IMMEDIATE")  # SQLite's write lock, as a commit in flight holds it
+        started = time.monotonic()
+        s.checkpointer._run()
+        assert time.monotonic() - started < 5  # the pool's busy timeout is 30 s
+        assert s.checkpointer._reset_at is None
+        writer.execute("ROLLBACK")
+        s.checkpointer._run()
+        assert s.checkpointer._reset_at == s.checkpointer.total
+    finally:
+        writer.close()
+        s.close()
+
+
+def test_a_checkpoint_measures_the_frames_per_commit_from_a_reset(tmp_path):
+    s = st.Store(tmp_path / "d").open()
+    try:
+        row = _stored_model(s, b"a model's bytes")
+        ck = s.checkpointer
+        while ck.running:
+            time.sleep(0.01)
+        ck.every = 10**9  # no thread: the checkpoints below are run here
+        ck._run()  # resets the WAL
+        for _ in range(100):
+            _plan_row(s, row)
+        ck._run()
+        pages = s._wal.conn.cursor().execute("PRAGMA wal_autocheckpoint").fetchone()[0]
+        # a plan row writes its table's page and its indexes' (and no more: it is small): 2-6 frames
+        assert pages / 6 / 2 <= ck.every <= pages / 2 / 2
+    finally:
+        s.close()
+
+
+def test_a_wal_a_burst_grew_past_the_limit_is_truncated_by_the_next_checkpoint(tmp_path):
+    """A reader's snapshot keeps every checkpoint from resetting the WAL, which grows on; SQLite would
+    cut it back only at the next write after a reset, which an idle service may never make."""
+    s = st.Store(tmp_path / "d").open()
+    wal = tmp_path / "d" / "planshift.sqlite3-wal"
+    reader = sqlite3.connect(tmp_path / "d" / "planshift.sqlite3", isolation_level=None)
+    try:
+        row = _stored_model(s, b"a model's bytes")
+        reader.execute("BEGIN")
+        reader.execute("SELECT count(*) FROM plans").fetchone()  # a read snapshot: the WAL cannot reset
+        while os.path.getsize(wal) <= _wal_bound(s):
+            _plan_row(s, row, wait=True)
+        reader.execute("COMMIT")
+        while s.checkpointer.running:
+            time.sleep(0.01)
+        s.checkpointer._run()
+        assert os.path.getsize(wal) <= _wal_bound(s)
+    finally:
+        reader.close()
         s.close()
