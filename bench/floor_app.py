@@ -31,8 +31,9 @@ app = FastAPI()
 
 
 @app.post("/v1/models/{model_id}/plans", status_code=201)
-def create_plan(model_id: str, body: PlanRequest) -> dict:
-    # a sync route, like the service's: run in the thread pool
+async def create_plan(model_id: str, body: PlanRequest) -> dict:
+    # async, like the service's route (which plans on the event loop when nothing has to wait): a
+    # sync one goes through the thread pool, and that hop made this floor ~20 % slower (1 client)
     return {"id": "pln_floor", "model_id": model_id, "feasible": True, "n": len(body.observation)}
 
 
