@@ -144,6 +144,14 @@ def _wal_bound(s) -> int:
     return 2 * pages * frame
 
 
+def _checkpoint_done(s, timeout: float = 30.0) -> None:
+    """Wait for the checkpoint thread a commit may have started (it is never two at a time)."""
+    deadline = time.monotonic() + timeout
+    while s.checkpointer.running and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not s.checkpointer.running
+
+
 def _plan_row(s, row, wait=False) -> None:
     s.create_plan(model_id=row.id, request={"target": {}}, plan={"feasible": True}, sha256=row.sha256, wait=wait)
 
@@ -162,9 +170,7 @@ def test_inline_commits_are_checkpointed_in_a_thread_and_the_wal_stays_bounded(t
                 except db.SQLiteBusy:  # a checkpoint holds the write lock
                     pass
             largest = max(largest, os.path.getsize(wal))
-        deadline = time.monotonic() + 30
-        while s.checkpointer.running and time.monotonic() < deadline:
-            time.sleep(0.05)
+        _checkpoint_done(s)
         # ~3.6 WAL frames a plan row: 1,500 of them would be ~5,400 frames without a checkpoint; the
         # thread runs one at half the auto-checkpoint's 1,000 (every ~140 commits)
         assert s.checkpointer.done >= 4
@@ -182,8 +188,7 @@ def test_a_checkpoint_does_not_wait_for_a_writer_that_holds_the_lock(tmp_path):
     try:
         row = _stored_model(s, b"a model's bytes")
         _plan_row(s, row)
-        while s.checkpointer.running:
-            time.sleep(0.01)
+        _checkpoint_done(s)
         writer.execute("BEGIN IMMEDIATE")  # SQLite's write lock, as a commit in flight holds it
         started = time.monotonic()
         s.checkpointer._run()
@@ -202,8 +207,7 @@ def test_a_checkpoint_measures_the_frames_per_commit_from_a_reset(tmp_path):
     try:
         row = _stored_model(s, b"a model's bytes")
         ck = s.checkpointer
-        while ck.running:
-            time.sleep(0.01)
+        _checkpoint_done(s)
         ck.every = 10**9  # no thread: the checkpoints below are run here
         ck._run()  # resets the WAL
         for _ in range(100):
@@ -229,8 +233,7 @@ def test_a_wal_a_burst_grew_past_the_limit_is_truncated_by_the_next_checkpoint(t
         while os.path.getsize(wal) <= _wal_bound(s):
             _plan_row(s, row, wait=True)
         reader.execute("COMMIT")
-        while s.checkpointer.running:
-            time.sleep(0.01)
+        _checkpoint_done(s)
         s.checkpointer._run()
         assert os.path.getsize(wal) <= _wal_bound(s)
     finally:
