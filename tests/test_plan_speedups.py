@@ -91,7 +91,14 @@ def test_hand_reach_stopping_early_changes_no_residual():
 
 def test_a_loaded_model_carries_the_planners_caches(paper_model):
     from planshift.learning.model import Model
+    from planshift.planning.planner import _CELLS_CAT, _CELLS_CAT_MAX, _concatenated
 
+    # a cache one short of full, as other models' plans leave it: the load's cells must all stay
+    # (emptied when full, it lost those the load had made before it filled up: a CI failure)
+    _CELLS_CAT.clear()
+    for k in range(_CELLS_CAT_MAX - 1):
+        _concatenated([np.full((2, 1), float(k))])
+    assert len(_CELLS_CAT) == _CELLS_CAT_MAX - 1
     m = Model.from_bytes(paper_model.to_bytes())
     assert getattr(m, "_hand_reach", None) is not None and m._hand_reach.kin is m.kin
     for h in m.pushed_by(0):
@@ -100,9 +107,10 @@ def test_a_loaded_model_carries_the_planners_caches(paper_model):
         assert cached is not None and cached[0] is m.map_between(0, h)
         assert set(b.__dict__.get("_polygon_at_zero", {})) == {False, True}  # object_polygon's, both kinds
     from planshift.learning.reach import parse_key
-    from planshift.planning.planner import _CELLS_CAT
 
-    for tau in {parse_key(k)[0] for k in m.reach.cells}:  # each τ's cells concatenated
+    taus = {parse_key(k)[0] for k in m.reach.cells}
+    assert len(taus) >= 2  # else the full cache above would test nothing
+    for tau in taus:  # each τ's cells concatenated
         assert tuple(id(pts) for _, pts in m.reach.cells_of(tau)) in _CELLS_CAT, tau
 
 

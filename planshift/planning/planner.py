@@ -26,6 +26,8 @@ any motion: :class:`planshift.errors.UnreachableTargetError`, whose ``kind`` tel
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -300,17 +302,26 @@ def _concatenated(cells: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     database stores a grown cell as a new array (a new id), so a hit is the same data.
     """
     key = tuple(map(id, cells))
-    hit = _CELLS_CAT.get(key)
-    if hit is None:
-        if len(_CELLS_CAT) >= _CELLS_CAT_MAX:
-            _CELLS_CAT.clear()
-        hit = _CELLS_CAT[key] = (list(cells), np.concatenate(cells), np.cumsum([0] + [len(c) for c in cells[:-1]]))
+    with _CELLS_CAT_LOCK:  # a model loaded ahead in another thread prepares its cells (Model.prepare)
+        hit = _CELLS_CAT.get(key)
+        if hit is not None:
+            _CELLS_CAT.move_to_end(key)
+            return hit[1], hit[2]
+    hit = (list(cells), np.concatenate(cells), np.cumsum([0] + [len(c) for c in cells[:-1]]))
+    with _CELLS_CAT_LOCK:
+        # the least recently used goes, not all of them: emptied when full, the cache dropped the
+        # cells a model's prepare had just made whenever it filled up during it (a CI failure of
+        # test_plan_speedups), and a service with many models lost every model's at once
+        _CELLS_CAT[key] = hit
+        while len(_CELLS_CAT) > _CELLS_CAT_MAX:
+            _CELLS_CAT.popitem(last=False)
     return hit[1], hit[2]
 
 
-#: concatenated reach cells per tuple of the cells' ids (see :func:`_nearest_in_cells`)
-_CELLS_CAT: dict = {}
+#: concatenated reach cells per tuple of the cells' ids (see :func:`_nearest_in_cells`), least recently used first
+_CELLS_CAT: OrderedDict = OrderedDict()
 _CELLS_CAT_MAX = 64
+_CELLS_CAT_LOCK = threading.Lock()
 
 
 def _check_stop(model, group: int, now: np.ndarray, goal: np.ndarray, *, pushing: int | None = None) -> None:
