@@ -137,7 +137,10 @@ def test_two_replicas_and_a_worker(cluster, tmp_path):
 
         # 3. RQ's timeout ---------------------------------------------------------------------------
         with LiveServer(tmp_path / "c", env={**env, "PLANSHIFT_JOB_TIMEOUT_S": "3"}) as c3, c3.client() as cc:
-            short = cc.post("/v1/models", json={"scene": "paper", "seed": 7}).json()
+            # the largest budget the service takes (~6x the default's steps): a default learn took
+            # under 3 s on a fast machine and succeeded (a CI failure); this one is killed at 3 s
+            longest = {"babble_steps": 20_000, "explore2_steps": 5_000, "explore3_steps": 5_000}
+            short = cc.post("/v1/models", json={"scene": "paper", "seed": 7, "budget": longest}).json()
             job = wait_job(ca, short["job_id"], lambda j: j["state"] not in ("queued", "running"))
             assert (job["state"], job["error"]) == ("failed", "timeout: learning ran longer than 3 s"), job
             assert ca.get(f"/v1/models/{short['model_id']}").json()["state"] == "failed"
