@@ -71,6 +71,11 @@ def push_hand_along(world, scene, obs, direction, length, step=0.01):
 # seed through its API (tests/test_service_e2e.py).
 PAPER_LEARN_SEED = 0
 
+# The largest budget the service takes by default (~6x the default's steps): for a learning job a
+# test must catch running (to cancel, kill or time it out). A default learn takes 2-3 s on a fast
+# machine and can end before the test gets there (a CI failure of test_service_replicas).
+LONGEST_BUDGET = {"babble_steps": 20_000, "explore2_steps": 5_000, "explore3_steps": 5_000}
+
 
 def _once_per_run(tmp_path_factory, worker_id, name, make, load):
     """``make(dir)`` in the first worker that asks (holding a lock), ``load(dir)`` in the others.

@@ -23,6 +23,7 @@ import httpx
 import pytest
 
 from service.testing import ROOT, LiveServer, free_port
+from conftest import LONGEST_BUDGET
 
 API_KEY = "defect-key"
 
@@ -85,7 +86,7 @@ def tmpfs(path: Path, size: str):
 # ----------------------------------------------------------------------------- one data directory, one server
 def test_second_server_on_a_data_directory_is_refused_and_the_first_keeps_its_job(tmp_path):
     with LiveServer(tmp_path / "data") as first, first.client() as c:
-        started = c.post("/v1/models", json={"scene": "paper", "seed": 3}).json()
+        started = c.post("/v1/models", json={"scene": "paper", "seed": 3, "budget": LONGEST_BUDGET}).json()
         proc = run_service(tmp_path / "data")
         assert_one_line_exit_2(proc, "another planshift service", f"pid {first.pid}")
         job = c.get(f"/v1/jobs/{started['job_id']}").json()

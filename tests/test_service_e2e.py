@@ -24,7 +24,7 @@ import sqlalchemy as sa
 from service import db
 from service.store import snapshot_of
 from service.testing import LiveServer, LiveWorker, remember_learned
-from conftest import assert_same_learn
+from conftest import LONGEST_BUDGET, assert_same_learn
 
 pytestmark = pytest.mark.slow
 
@@ -337,8 +337,8 @@ def _running_pid(data_dir, job_id, timeout=60):
 def test_queue_bound_429_and_cancel_really_stops(tmp_path):
     env = {"PLANSHIFT_MAX_CONCURRENT_JOBS": "1", "PLANSHIFT_MAX_QUEUED_JOBS": "1", "PLANSHIFT_RETRY_AFTER_S": "7"}
     with LiveServer(tmp_path / "data", env=env) as srv, srv.client() as c:
-        a = c.post("/v1/models", json={"scene": "paper", "seed": 1}).json()
-        b = c.post("/v1/models", json={"scene": "paper", "seed": 2}).json()
+        a = c.post("/v1/models", json={"scene": "paper", "seed": 1, "budget": LONGEST_BUDGET}).json()
+        b = c.post("/v1/models", json={"scene": "paper", "seed": 2, "budget": LONGEST_BUDGET}).json()
         before = snapshot_of(srv.data_dir)
         r = c.post("/v1/models", json={"scene": "paper", "seed": 3})
         problem(r, 429, "too-many-jobs")
@@ -367,7 +367,7 @@ def test_killed_server_leaves_no_worker_and_restart_marks_interrupted(tmp_path):
     srv = LiveServer(tmp_path / "data").start()
     try:
         with srv.client() as c:
-            started = c.post("/v1/models", json={"scene": "paper", "seed": 4}).json()
+            started = c.post("/v1/models", json={"scene": "paper", "seed": 4, "budget": LONGEST_BUDGET}).json()
         pid = _running_pid(srv.data_dir, started["job_id"])
         srv.stop(kill=True)  # SIGKILL: no shutdown handler runs
         deadline = time.monotonic() + 10

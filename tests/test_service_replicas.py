@@ -26,6 +26,7 @@ import pytest
 from planshift.world.simulator import World
 from service.store import snapshot_of
 from service.testing import LiveServer, LiveWorker, free_port
+from conftest import LONGEST_BUDGET
 
 pytestmark = pytest.mark.slow
 
@@ -137,16 +138,13 @@ def test_two_replicas_and_a_worker(cluster, tmp_path):
 
         # 3. RQ's timeout ---------------------------------------------------------------------------
         with LiveServer(tmp_path / "c", env={**env, "PLANSHIFT_JOB_TIMEOUT_S": "3"}) as c3, c3.client() as cc:
-            # the largest budget the service takes (~6x the default's steps): a default learn took
-            # under 3 s on a fast machine and succeeded (a CI failure); this one is killed at 3 s
-            longest = {"babble_steps": 20_000, "explore2_steps": 5_000, "explore3_steps": 5_000}
-            short = cc.post("/v1/models", json={"scene": "paper", "seed": 7, "budget": longest}).json()
+            short = cc.post("/v1/models", json={"scene": "paper", "seed": 7, "budget": LONGEST_BUDGET}).json()
             job = wait_job(ca, short["job_id"], lambda j: j["state"] not in ("queued", "running"))
             assert (job["state"], job["error"]) == ("failed", "timeout: learning ran longer than 3 s"), job
             assert ca.get(f"/v1/models/{short['model_id']}").json()["state"] == "failed"
 
         # 4. cancel on A stops the work horse on the worker ---------------------------------------
-        doomed = cb.post("/v1/models", json={"scene": "paper", "seed": 8}).json()
+        doomed = cb.post("/v1/models", json={"scene": "paper", "seed": 8, "budget": LONGEST_BUDGET}).json()
         wait_job(ca, doomed["job_id"], lambda j: j["state"] == "running")
         horse = running_pid(url, doomed["job_id"])
         assert horse and alive(horse)
@@ -157,9 +155,9 @@ def test_two_replicas_and_a_worker(cluster, tmp_path):
         assert ca.delete(f"/v1/jobs/{doomed['job_id']}").status_code == 409
 
         # 5. one running, one waiting: the next is refused by the other replica -----------------------
-        victim = ca.post("/v1/models", json={"scene": "paper", "seed": 9}).json()
+        victim = ca.post("/v1/models", json={"scene": "paper", "seed": 9, "budget": LONGEST_BUDGET}).json()
         wait_job(cb, victim["job_id"], lambda j: j["state"] == "running")
-        waiting = ca.post("/v1/models", json={"scene": "paper", "seed": 10}).json()
+        waiting = ca.post("/v1/models", json={"scene": "paper", "seed": 10, "budget": LONGEST_BUDGET}).json()
         r = cb.post("/v1/models", json={"scene": "paper", "seed": 11})
         assert r.status_code == 429 and r.headers["retry-after"], r.text
         assert cb.get(f"/v1/jobs/{waiting['job_id']}").json()["state"] == "queued"  # held back by RQ's limit
