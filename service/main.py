@@ -31,6 +31,9 @@ from service.settings import Settings, get_settings
 
 log = logging.getLogger("planshift.service")
 
+#: the routers in the order the OpenAPI schema lists them (the order they are matched in is create_app's)
+DOCUMENTED = (health.router, models.router, jobs.router, plans.router, rollouts.router)
+
 DESCRIPTION = """Learn hierarchical planning spaces from motion, then plan through mode transitions.
 
 Learning runs as a job: `POST /v1/models` answers 202 with a `job_id` to poll at `GET /v1/jobs/{job_id}`.
@@ -62,12 +65,16 @@ def create_app(settings: Settings | None = None, core: Core | None = None) -> Fa
     problems.install(app)
 
     auth = [Depends(require_api_key)] if settings.api_key is not None else []
-    app.include_router(health.router)
-    for r in (models.router, jobs.router, plans.router, rollouts.router):
+    # FastAPI's router tries the included routers in the order they were included, and every one
+    # tried before the match costs the request: the plans router goes first, as the one a robot
+    # calls in a loop (~35 us of the ~0.3 ms FastAPI and the middleware take of a plan request,
+    # issue 13).  The schema keeps the reading order, DOCUMENTED.
+    for r in (plans.router, models.router, jobs.router, rollouts.router):
         app.include_router(r, dependencies=auth)
+    app.include_router(health.router)
     app.state.route_table = [
         (route.path_regex, route.methods)
-        for r in (health.router, models.router, jobs.router, plans.router, rollouts.router)
+        for r in DOCUMENTED
         for route in r.routes
         if getattr(route, "methods", None)
     ]
@@ -81,7 +88,9 @@ def create_app(settings: Settings | None = None, core: Core | None = None) -> Fa
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            place = {id(r): k for k, r in enumerate(DOCUMENTED)}
+            routes = sorted(app.routes, key=lambda r: place.get(id(getattr(r, "original_router", None)), -1))
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=routes)
             schema.setdefault("components", {}).setdefault("schemas", {}).update(problems.openapi_components())
             apply_limits(schema, settings)
             document_storage_errors(schema)
