@@ -22,7 +22,7 @@ import time
 import pytest
 
 from planshift import UnreachableTargetError
-from service import db
+from service import db, work
 from service import store as st
 from service.core import FairLock
 from service.problems import ServiceError
@@ -67,6 +67,12 @@ def test_the_plan_is_made_here_only_when_nothing_has_to_wait(served, state):
     core._plan_seconds.pop(row.id)  # a plan of unknown cost (the model's first) runs in the pool
     first = core.create_plan_now(row.id, obs, joints, TARGET)
     assert callable(first) and isinstance(first(), PlanRow)
+    # a model's first plan is its slowest (its caches fill): on a loaded machine it may cost more than
+    # INLINE_PLAN_MAX_S, and then its next plans go to the pool too, until the cost has decayed
+    for _ in range(8):
+        if core._plan_seconds.get(row.id) <= work.INLINE_PLAN_MAX_S:
+            break
+        core.create_plan(row.id, obs, joints, TARGET)
     now = core.create_plan_now(row.id, obs, joints, TARGET)
     assert isinstance(now, PlanRow) and other.get_plan(now.id) == now
 
