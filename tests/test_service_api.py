@@ -86,13 +86,14 @@ def test_the_schema_reads_in_resource_order_though_plans_are_matched_first(http)
     request should not pay for the others); the schema still lists health, models, jobs, plans,
     rollouts, each router's paths in its own order."""
     from service.main import DOCUMENTED, create_app
+    from service.routers import plans
 
     listed = list(http.get("/openapi.json").json()["paths"])
     expected = list(dict.fromkeys(route.path for r in DOCUMENTED for route in r.routes))
     assert listed == expected
     assert listed[0] == "/healthz" and listed.index("/v1/models") < listed.index("/v1/models/{model_id}/plans")
     included = [r for r in create_app().routes if hasattr(r, "original_router")]
-    assert included[0].original_router is DOCUMENTED[3]  # service.routers.plans.router
+    assert included[0].original_router is plans.router
 
 
 @pytest.mark.parametrize(
