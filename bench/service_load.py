@@ -19,7 +19,9 @@ for seeds 0..15, the targets the paper's Task 1 (hand to [1.3, 0.6]) and Task 2 
 Prints one JSON line per client count: for the service and the floor ``requests``, ``errors``
 (anything but 201), ``rps``, ``p50_ms``, ``p99_ms``, ``cpu_s`` (the server process's CPU time
 over the windows) beside ``duration_s``, and the ratios ``rps_ratio`` (service / floor) and
-``p99_ratio``, with ``rps_ratio_rounds``, each window pair's own ratio.  Then one line with the
+``p99_ratio``, with ``rps_ratio_rounds``, each window pair's own ratio, and ``steal_pct`` (the share
+of the machine's CPU time its hypervisor gave to other guests during the windows; per window pair in
+``steal_pct_rounds``: a contended host lowers the ratio, bench/README.md).  Then one line with the
 **first-request latencies** on their own:
 ``first_plan_after_ready_ms`` (the first plan the moment the learn job reports success) and
 ``first_plan_after_restart_ms`` (the first plan after the service is stopped and started again on
@@ -295,12 +297,29 @@ class FloorServer:
             self.proc.wait(20)
 
 
+def host_ticks() -> tuple[int, int]:
+    """(steal, all) CPU ticks of the whole machine since boot, from /proc/stat (0, 0 where there is none).
+
+    Steal is the time the hypervisor gave this VM's virtual CPUs to another guest while they had
+    work: on the shared 2-core host of bench/README.md it was 20-30 % during a 1-client run, and the
+    service (a few ms of work a request, after an idle wait each time) loses more to it than the floor."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    # user nice system idle iowait irq softirq steal [guest guest_nice: already inside user and nice]
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
 def timed_load(url: str, pid: int | None, model_id: str, clients: int, duration: float, warm: int) -> dict:
-    """run_load with the server process's CPU time over the window (warm-up included in neither)."""
-    cpu = {}
+    """run_load with the server process's CPU time and the machine's steal ticks over the window (warm-up
+    included in neither)."""
+    cpu, host = {}, {}
 
     def mark(key):
         cpu[key] = cpu_seconds([pid]) if pid else None
+        host[key] = host_ticks()
 
     # the warm-up is inside run_load: CPU is read around the whole call, then the warm-up's share is
     # removed by measuring it on its own first
@@ -311,7 +330,15 @@ def timed_load(url: str, pid: int | None, model_id: str, clients: int, duration:
     out["cpu_s"] = round(cpu["1"] - cpu["0"], 2) if pid else None
     out["cpu_ms_per_request"] = round(1e3 * out["cpu_s"] / out["requests"], 3) if pid and out["requests"] else None
     out["warm_requests"] = (res or {}).get("requests", 0)
+    out["_host_ticks"] = tuple(b - a for a, b in zip(host["0"], host["1"]))
+    out["steal_pct"] = steal_pct([out["_host_ticks"]])
     return out
+
+
+def steal_pct(ticks: list[tuple[int, int]]) -> float | None:
+    """The machine's steal time over windows of (steal, all) ticks, in per cent of all its CPU time."""
+    total = sum(t for _, t in ticks)
+    return round(100.0 * sum(s for s, _ in ticks) / total, 1) if total else None
 
 
 def merged(rounds: list[dict]) -> dict:
@@ -325,7 +352,7 @@ def merged(rounds: list[dict]) -> dict:
     cpu = None if any(r["cpu_s"] is None for r in rounds) else round(sum(r["cpu_s"] for r in rounds), 2)
     n = out["requests"]
     return {**out, "cpu_s": cpu, "cpu_ms_per_request": round(1e3 * cpu / n, 3) if cpu is not None and n else None,
-            "warm_requests": rounds[0]["warm_requests"]}
+            "warm_requests": rounds[0]["warm_requests"], "steal_pct": steal_pct([r.pop("_host_ticks") for r in rounds])}
 
 
 def against_floor(a: argparse.Namespace, srv: LiveServer, model_id: str) -> list[dict]:
@@ -345,8 +372,10 @@ def against_floor(a: argparse.Namespace, srv: LiveServer, model_id: str) -> list
                 pairs.append((timed_load(srv.url, srv.pid, model_id, n, a.duration / a.rounds, warm),
                               timed_load(floor.url, fpid, model_id, n, a.duration / a.rounds, warm)))
             per_round = [round(s["rps"] / f["rps"], 3) if f["rps"] else None for s, f in pairs]
+            steal_rounds = [(s["steal_pct"], f["steal_pct"]) for s, f in pairs]
             svc, flo = merged([s for s, _ in pairs]), merged([f for _, f in pairs])
             line = {"clients": n, "service": svc, "floor": flo, "rounds": a.rounds, "rps_ratio_rounds": per_round,
+                    "steal_pct_rounds": steal_rounds,
                     "rps_ratio": round(svc["rps"] / flo["rps"], 3) if flo["rps"] else None,
                     "p50_ratio": round(svc["p50_ms"] / flo["p50_ms"], 3) if flo["p50_ms"] else None,
                     "p99_ratio": round(svc["p99_ms"] / flo["p99_ms"], 3) if flo["p99_ms"] else None,
