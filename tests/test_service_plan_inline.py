@@ -73,6 +73,10 @@ def test_the_plan_is_made_here_only_when_nothing_has_to_wait(served, state):
         if core._plan_seconds.get(row.id) <= work.INLINE_PLAN_MAX_S:
             break
         core.create_plan(row.id, obs, joints, TARGET)
+    # and the plans' commits start the WAL's checkpoint in a thread (the first commits of a store, one
+    # each): while it copies it holds SQLite's write lock, and a plan row then goes to the pool
+    # rather than wait (a CI run met it there) -- nothing may be running that the row would wait for
+    _checkpoint_done(core.store)
     now = core.create_plan_now(row.id, obs, joints, TARGET)
     assert isinstance(now, PlanRow) and other.get_plan(now.id) == now
 
