@@ -160,6 +160,14 @@ def _where(loc: list[str | int]) -> str:
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    if isinstance(exc.body, (bytes, bytearray)) and exc.body:
+        # FastAPI parses a body as JSON only under a JSON content type (application/json, */*+json)
+        # and hands any other one to validation as bytes, which then reads "body: Input should be a
+        # valid dictionary": `curl -d '{...}'` (form-encoded by default) met that sentence
+        sent = request.headers.get("content-type")
+        how = f"as {sent}" if sent else "without a Content-Type"
+        return problem_response(request, 415, f"The request body must be JSON, sent with Content-Type: "
+                                f"application/json; this one was sent {how}.", slug="unsupported-media-type")
     errors = list(exc.errors())
     if any(e.get("type") == "json_invalid" for e in errors):
         e = next(e for e in errors if e.get("type") == "json_invalid")

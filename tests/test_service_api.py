@@ -174,6 +174,23 @@ def test_bad_input_is_a_4xx_sentence_and_changes_nothing(server, http, path, raw
     assert snapshot_of(server.store_target) == before
 
 
+@pytest.mark.parametrize("content_type", [None, "application/x-www-form-urlencoded", "text/plain"])
+@pytest.mark.parametrize("path", ["/v1/models", "/v1/models/mdl_x/plans", "/v1/plans/pln_x/step"])
+def test_a_body_not_sent_as_json_is_a_415_that_says_so(server, http, path, content_type):
+    # the body is good JSON; only its content type is wrong (curl -d sends form-encoded by default)
+    raw = json.dumps({"scene": "paper"} if path == "/v1/models" else
+                     {"observation": [1, 0.5, 1, 1.6], "joints": [0, 0], "target": {"3": 1.9}}).encode()
+    before = snapshot_of(server.store_target)
+    headers = {"content-type": content_type} if content_type else {}
+    r = http.post(path, content=raw, headers=headers)
+    body = assert_problem(r, 415, contains="Content-Type: application/json")
+    assert body["type"].endswith("unsupported-media-type")
+    assert (content_type or "without a Content-Type") in body["detail"]
+    assert snapshot_of(server.store_target) == before
+    # the same body as JSON is not refused for its type (it reaches validation or the route)
+    assert http.post(path, content=raw, headers={"content-type": "application/json"}).status_code != 415
+
+
 def test_scene_over_the_size_limits(server, http):
     scene = copy.deepcopy(PAPER_SCENE)
     n = 9

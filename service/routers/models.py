@@ -48,7 +48,7 @@ def public(row: ModelRow) -> ModelPublic:
                          "GetFigure": {"operationId": "get_figure",
                                        "parameters": {"model_id": "$response.body#/model_id"}},
                      }},
-               **problem_responses(400, 401, 413, 422, 429, 500)},
+               **problem_responses(400, 401, 413, 415, 422, 429, 500)},
 )
 def create_model(body: ModelCreate, core: CoreDep, response: Response) -> ModelCreated:
     """Start learning a model; returns at once with the job to poll (GET /v1/jobs/{job_id})."""

@@ -51,7 +51,7 @@ def document(row: PlanRow, status_code: int = 200, headers: dict[str, str] | Non
                          "GetPlan": {"operationId": "get_plan", "parameters": {"plan_id": "$response.body#/id"}},
                          "Step": {"operationId": "step", "parameters": {"plan_id": "$response.body#/id"}},
                      }},
-               **problem_responses(400, 401, 404, 409, 413, 422, 500)},
+               **problem_responses(400, 401, 404, 409, 413, 415, 422, 500)},
 )
 async def create_plan(model_id: ModelId, body: PlanCreate, core: CoreDep) -> Response:
     """Plan from the current observation and joints to a target; an unreachable target is a 422 with the reason."""
@@ -71,7 +71,7 @@ def get_plan(plan_id: PlanId, core: CoreDep) -> Response:
 @router.post(
     "/v1/plans/{plan_id}/step",
     response_model=StepPublic,
-    responses=problem_responses(400, 401, 404, 409, 413, 422, 500),
+    responses=problem_responses(400, 401, 404, 409, 413, 415, 422, 500),
 )
 def step(plan_id: PlanId, body: StepCreate, core: CoreDep) -> StepPublic:
     """One closed-loop control step: the next `dtheta` for the robot's current observation and joints."""

@@ -42,7 +42,7 @@ def wants_html(accept: str | None) -> bool:
 @router.post(
     "/v1/models/{model_id}/rollouts",
     response_model=RolloutPublic,
-    responses={**problem_responses(400, 401, 404, 409, 413, 422, 429, 500),
+    responses={**problem_responses(400, 401, 404, 409, 413, 415, 422, 429, 500),
                200: {"content": {"text/html": {"schema": {"type": "string"}}},
                      "description": "The rollout (JSON), or its HTML replay with `Accept: text/html`."}},
 )
