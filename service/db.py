@@ -7,7 +7,8 @@ so that replicas starting together do not race.
 
 SQLite is opened in WAL mode with ``synchronous=FULL`` (``NORMAL`` for the writes a client can
 redo: plan rows) and every write transaction starts with ``BEGIN IMMEDIATE`` (the SQLAlchemy recipe for SQLite's transactions): a transaction that reads and
-then writes cannot be overtaken by another writer.  On PostgreSQL the same read-then-write steps
+then writes cannot be overtaken by another writer.  A plan row is one statement, its own transaction
+(:func:`sqlite_redoable`).  On PostgreSQL the same read-then-write steps
 take a transaction-level advisory lock (:func:`serialize`).
 """
 from __future__ import annotations
@@ -194,15 +195,27 @@ class SQLiteBusy(Exception):
 
 def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], values: dict[str, Any],
                     *, wait: bool = True, held: Any = None) -> bool:
-    """Run one compiled write (:func:`sqlite_statement`) as a redoable transaction; True if it returned a row.
+    """Run one compiled write (:func:`sqlite_statement`), a single statement, as its own transaction;
+    True if it changed a row.
 
-    What ``Store._tx(redoable=True)`` does -- BEGIN IMMEDIATE, ``synchronous=NORMAL`` (set only when the
-    pooled connection has the other one, as :func:`make_engine`'s begin event does), the statement,
-    COMMIT -- but on the pooled connection's own ``sqlite3`` handle, without SQLAlchemy's Connection,
+    What ``Store._tx(redoable=True)`` does -- ``synchronous=NORMAL`` (set only when the pooled
+    connection has the other one, as :func:`make_engine`'s begin event does), the statement, its
+    commit -- but on the pooled connection's own ``sqlite3`` handle, without SQLAlchemy's Connection,
     Transaction, event and result layers: those were ~0.5 ms of the ~0.9 ms a plan row cost (issue 13).
-    sqlite3 keeps the statement prepared (its per-connection statement cache).  The commit is the
-    same commit, so a 201 means what it meant.  A driver error is raised as SQLAlchemy would raise it
-    (``sqlalchemy.exc.OperationalError`` ...), which the problem handlers and the full-disk handling know.
+    sqlite3 keeps the statement prepared (its per-connection statement cache).  A driver error is
+    raised as SQLAlchemy would raise it (``sqlalchemy.exc.OperationalError`` ...), which the problem
+    handlers and the full-disk handling know.
+
+    One statement in autocommit mode (the driver connection's ``isolation_level`` is None): SQLite
+    takes the write lock, writes, commits and lets go inside the one ``sqlite3_step``, during which
+    the driver has released the GIL.  It was BEGIN IMMEDIATE, the statement and COMMIT, three calls:
+    a thread-pool thread holding the write lock between them waited for the GIL while the event
+    loop planned, up to the interpreter's 5 ms switch interval each time, and every plan row the
+    loop wrote meanwhile found the lock taken and went to the pool as well.  Under 8 clients a third
+    of the rows went that way and the p99 was 100-120 ms (issue 13).  A failed statement writes
+    nothing, so the write stays redoable; the commit is the same commit, so a 201 means what it
+    meant.  The statement must not have a RETURNING clause: its rows would keep the statement, and
+    the lock, open past the call.
 
     ``wait=False``: :class:`SQLiteBusy` at once, instead of the busy timeout's wait, when another
     connection holds the write lock (for the event loop's thread: ``service.work``).  The commit keeps
@@ -217,28 +230,21 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
     fairy = held if held is not None else engine.raw_connection()  # a pooled one: the connect event's PRAGMAs ran
     try:
         conn = fairy.driver_connection
-        begun = False
         try:
             if held is not None:
-                _begin_now(conn)  # NORMAL and no busy wait already (hold_for_writes_now)
-            else:
-                if fairy.info.get("planshift_sync") != "NORMAL":
-                    conn.execute("PRAGMA synchronous=NORMAL")
-                    fairy.info["planshift_sync"] = "NORMAL"
-                if wait:
-                    conn.execute("BEGIN IMMEDIATE")
-                else:
-                    conn.execute("PRAGMA busy_timeout=0")
-                    try:
-                        _begin_now(conn)
-                    finally:
-                        conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
-            begun = True
-            returned = conn.execute(sql, params).fetchone() is not None
-            conn.execute("COMMIT")
-            return returned
+                return _write_now(conn, sql, params)  # NORMAL and no busy wait already (hold_for_writes_now)
+            if fairy.info.get("planshift_sync") != "NORMAL":
+                conn.execute("PRAGMA synchronous=NORMAL")
+                fairy.info["planshift_sync"] = "NORMAL"
+            if wait:
+                return conn.execute(sql, params).rowcount > 0
+            conn.execute("PRAGMA busy_timeout=0")
+            try:
+                return _write_now(conn, sql, params)
+            finally:
+                conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         except sqlite3.Error as exc:
-            if begun and conn.in_transaction:
+            if conn.in_transaction:  # not after a failed autocommit statement; a connection left so is not reused
                 try:
                     conn.execute("ROLLBACK")
                 except sqlite3.Error:
@@ -249,10 +255,10 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
             fairy.close()  # back to the pool (its reset-on-return rollback is a no-op outside a transaction)
 
 
-def _begin_now(conn: sqlite3.Connection) -> None:
-    """BEGIN IMMEDIATE on a connection whose busy timeout is 0: :class:`SQLiteBusy` if another has the lock."""
+def _write_now(conn: sqlite3.Connection, sql: str, params: dict[str, Any]) -> bool:
+    """The statement on a connection whose busy timeout is 0: :class:`SQLiteBusy` if another has the lock."""
     try:
-        conn.execute("BEGIN IMMEDIATE")
+        return conn.execute(sql, params).rowcount > 0
     except sqlite3.OperationalError as exc:
         if exc.sqlite_errorcode & 0xFF == sqlite3.SQLITE_BUSY:
             raise SQLiteBusy() from None

@@ -414,7 +414,7 @@ class Store:
         is not.  Returns the row as :meth:`get_plan` would read it back, without reading it back.
 
         One statement, built once (:data:`_PLAN_INSERT`): the row is inserted only if the model is
-        ready, and the id it returns says that it was (PostgreSQL's driver reports no row count for it).
+        ready, and the id it returns (SQLite: its row count) says that it was.
         ``wait=False`` (SQLite): :class:`service.db.SQLiteBusy` instead of waiting for another writer.
         """
         plan_id = new_id("pln")
@@ -503,20 +503,23 @@ class Store:
         return _snapshot(self.engine)
 
 
-def _plan_insert(with_sha: bool) -> sa.Insert:
-    """INSERT INTO plans ... SELECT the values WHERE the model is ready (and has that artifact)."""
+def _plan_insert(with_sha: bool, returning: bool = True) -> sa.Insert:
+    """INSERT INTO plans ... SELECT the values WHERE the model is ready (and has that artifact); with
+    ``returning``, RETURNING the id (PostgreSQL's driver reports no row count for it; SQLite's
+    statement goes without, :func:`service.db.sqlite_redoable`)."""
     cols = ("id", "model_id", "request", "plan", "created_at")
     ready = [M.c.id == sa.bindparam("ready_id"), M.c.state == "ready"]
     if with_sha:
         ready.append(M.c.sha256 == sa.bindparam("ready_sha"))
     values = sa.select(*(sa.bindparam(c, type_=P.c[c].type) for c in cols)).where(sa.exists().where(*ready))
-    return P.insert().from_select(list(cols), values).returning(P.c.id)  # a row back: it was ready
+    insert = P.insert().from_select(list(cols), values)
+    return insert.returning(P.c.id) if returning else insert  # a row back (or a row count): it was ready
 
 
 #: the plan insert without and with the artifact check; built once, so a request does not build it again
 _PLAN_INSERT = (_plan_insert(False), _plan_insert(True))
-#: the same two, compiled once for SQLite (named parameters; the constants they bind: 'ready')
-_PLAN_INSERT_SQLITE = tuple(db.sqlite_statement(stmt) for stmt in _PLAN_INSERT)
+#: the same two without RETURNING, compiled once for SQLite (named parameters; the constants they bind: 'ready')
+_PLAN_INSERT_SQLITE = tuple(db.sqlite_statement(_plan_insert(with_sha, returning=False)) for with_sha in (False, True))
 
 
 def _snapshot(engine: Engine) -> dict[str, Any]:

@@ -64,14 +64,16 @@ def served(tmp_path, artifact):
         core.close()
 
 
-def test_a_plan_on_a_loaded_model_is_one_transaction_and_answers_the_row_stored(served, state):
+def test_a_plan_on_a_loaded_model_is_one_statement_and_answers_the_row_stored(served, state):
     core, rows, _ = served
-    began = []  # what SQLite itself ran: the plan row goes to SQLite without SQLAlchemy's Connection
-    sa.event.listen(core.store.engine, "checkout", lambda dbapi, *_: dbapi.set_trace_callback(
-        lambda sql: began.append(sql) if sql.startswith("BEGIN") else None))
+    ran = []  # what SQLite itself ran: the plan row goes to SQLite without SQLAlchemy's Connection
+    sa.event.listen(core.store.engine, "checkout", lambda dbapi, *_: dbapi.set_trace_callback(ran.append))
     obs, joints = state
     prow = core.create_plan(rows[0].id, obs, joints, TARGET)
-    assert began == ["BEGIN IMMEDIATE"]
+    # one autocommit statement, no BEGIN ... COMMIT: a thread holding SQLite's write lock between
+    # those waited for the GIL while the loop planned, and the loop's own rows queued behind it
+    writes = [sql for sql in ran if sql.split(None, 1)[0].upper() in ("BEGIN", "COMMIT", "INSERT", "UPDATE", "DELETE")]
+    assert len(writes) == 1 and writes[0].startswith("INSERT INTO plans"), writes
     assert prow == core.store.get_plan(prow.id)
 
 
