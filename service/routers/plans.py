@@ -1,18 +1,70 @@
 """Plans: POST /v1/models/{model_id}/plans, GET /v1/plans/{plan_id}, POST /v1/plans/{plan_id}/step."""
 from __future__ import annotations
 
+from collections.abc import Callable, Coroutine
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Response, status
+import orjson
+from fastapi import APIRouter, Path, Request, Response, status
+from fastapi.routing import APIRoute
+from fastapi.telemetry import get_telemetry_data
 from starlette.concurrency import run_in_threadpool
 
+from service.core import Core
 from service.deps import CoreDep
 from service.jsontext import document_bytes
 from service.problems import problem_responses
 from service.schemas import PlanCreate, PlanPublic, StepCreate, StepPublic
 from service.store import PlanRow
 
-router = APIRouter(tags=["plans"])
+#: the model id's longest (ModelId's max_length): a longer one is FastAPI's to refuse
+MODEL_ID_MAX = 64
+
+
+class PlanRoute(APIRoute):
+    """FastAPI's route, with a shorter request handler for ``create_plan``'s plain requests.
+
+    A robot calls the plan route in a loop, and FastAPI's generic handler (dependency solving,
+    content-type dispatch, ``json.loads``, validation through a ``TypeAdapter``) was ~0.17 of the
+    ~1 ms an in-process plan request took (issue 13).  For a body sent as JSON that orjson parses and
+    :class:`PlanCreate` validates -- the model FastAPI validates it with -- the handler calls the
+    route's own :func:`create_plan_in` at once.  Everything else goes to FastAPI's handler, which
+    answers it as it always did (the body is kept on the request, so it is read once): another
+    content type, a body orjson or the model refuses (NaN, a wrong field: the same 415, 400 or 422),
+    a model id over its length, an API key (the routers then carry its dependency), a dependency
+    override, and FastAPI's telemetry when it is on.  Errors raised here reach the app's exception
+    handlers as the route's own do: this is the route's handler, inside FastAPI's error handling.
+    """
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        default = super().get_route_handler()
+        if self.name != "create_plan":
+            return default
+
+        async def handler(request: Request) -> Response:
+            model_id = request.path_params.get("model_id", "")
+            if (not _json_type(request.headers.get("content-type")) or len(model_id) > MODEL_ID_MAX
+                    or request.app.state.settings.api_key is not None or request.app.dependency_overrides
+                    or get_telemetry_data() is not None):
+                return await default(request)
+            try:
+                body = PlanCreate.model_validate(orjson.loads(await request.body()))
+            except ValueError:  # orjson's JSONDecodeError and pydantic's ValidationError are ValueErrors
+                return await default(request)
+            return await create_plan_in(request.app.state.core, model_id, body)
+
+        return handler
+
+
+def _json_type(content_type: str | None) -> bool:
+    """``application/json`` or ``application/*+json``, parameters aside: what FastAPI parses as JSON."""
+    if not content_type:
+        return False
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+
+
+router = APIRouter(tags=["plans"], route_class=PlanRoute)
 
 ModelId = Annotated[str, Path(max_length=64, description="A ready model's id.")]
 PlanId = Annotated[str, Path(max_length=64, description="A plan id from POST /v1/models/{model_id}/plans.")]
@@ -55,6 +107,11 @@ def document(row: PlanRow, status_code: int = 200, headers: dict[str, str] | Non
 )
 async def create_plan(model_id: ModelId, body: PlanCreate, core: CoreDep) -> Response:
     """Plan from the current observation and joints to a target; an unreachable target is a 422 with the reason."""
+    return await create_plan_in(core, model_id, body)
+
+
+async def create_plan_in(core: Core, model_id: str, body: PlanCreate) -> Response:
+    """:func:`create_plan`'s work, for it and for :class:`PlanRoute`'s handler."""
     # on the loop when nothing needs a wait, else in the thread pool (service.work.LibraryWork.create_plan_now)
     row = core.create_plan_now(model_id, body.observation, body.joints, dict(body.target))
     if not isinstance(row, PlanRow):
