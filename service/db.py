@@ -211,8 +211,8 @@ def sqlite_redoable(engine: Engine, statement: tuple[str, dict[str, Any]], value
     the driver has released the GIL.  It was BEGIN IMMEDIATE, the statement and COMMIT, three calls:
     a thread-pool thread holding the write lock between them waited for the GIL while the event
     loop planned, up to the interpreter's 5 ms switch interval each time, and every plan row the
-    loop wrote meanwhile found the lock taken and went to the pool as well.  Under 8 clients a third
-    of the rows went that way and the p99 was 100-120 ms (issue 13).  A failed statement writes
+    loop wrote meanwhile found the lock taken and went to the pool as well.  Under 8 clients 38 % of
+    the rows went that way and the p99 was 66-109 ms (issue 13).  A failed statement writes
     nothing, so the write stays redoable; the commit is the same commit, so a 201 means what it
     meant.  The statement must not have a RETURNING clause: its rows would keep the statement, and
     the lock, open past the call.

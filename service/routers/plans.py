@@ -17,7 +17,7 @@ from service.problems import problem_responses
 from service.schemas import PlanCreate, PlanPublic, StepCreate, StepPublic
 from service.store import PlanRow
 
-#: the model id's longest (ModelId's max_length): a longer one is FastAPI's to refuse
+#: the longest model id (ModelId's max_length): a longer one is FastAPI's to refuse
 MODEL_ID_MAX = 64
 
 
@@ -66,7 +66,7 @@ def _json_type(content_type: str | None) -> bool:
 
 router = APIRouter(tags=["plans"], route_class=PlanRoute)
 
-ModelId = Annotated[str, Path(max_length=64, description="A ready model's id.")]
+ModelId = Annotated[str, Path(max_length=MODEL_ID_MAX, description="A ready model's id.")]
 PlanId = Annotated[str, Path(max_length=64, description="A plan id from POST /v1/models/{model_id}/plans.")]
 
 
