@@ -19,7 +19,7 @@ def finite_vector(v, n: int, name: str) -> np.ndarray:
         raise InvalidInputError(f"{name} must be a list of {n} numbers") from None
     if arr.shape != (n,):
         raise InvalidInputError(f"{name} must have {n} entries, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():  # the method: np.all's dispatch was ~2 us of every plan's two checks
         raise InvalidInputError(f"{name} must be finite (no NaN or infinity)")
     return arr
 

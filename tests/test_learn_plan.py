@@ -128,6 +128,14 @@ def test_bad_observation_is_invalid_input(model, start):
         plan(model, observation=[np.nan] * 4, joints=start.theta, target={0: 1.3, 1: 0.6})
     with pytest.raises(InvalidInputError):
         plan(model, observation=start.y[:3], joints=start.theta, target={0: 1.3, 1: 0.6})
+    for k, bad in ((0, np.nan), (3, np.inf)):  # one bad number among good ones, in either vector
+        y, th = np.array(start.y, float), np.array(start.theta, float)
+        y[k] = bad
+        with pytest.raises(InvalidInputError, match="observation must be finite"):
+            plan(model, observation=y, joints=start.theta, target={0: 1.3, 1: 0.6})
+        th[k % len(th)] = bad
+        with pytest.raises(InvalidInputError, match="joints must be finite"):
+            plan(model, observation=start.y, joints=th, target={0: 1.3, 1: 0.6})
 
 
 def test_task1_hand_reaches_the_target_in_dart(model):

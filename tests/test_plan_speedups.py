@@ -105,7 +105,9 @@ def test_a_loaded_model_carries_the_planners_caches(paper_model):
         b = m.boundary_between(0, h)
         cached = getattr(b, "_free_hand", None)
         assert cached is not None and cached[0] is m.map_between(0, h)
-        assert set(b.__dict__.get("_polygon_at_zero", {})) == {False, True}  # object_polygon's, both kinds
+        kept = b.__dict__.get("_polygon_at_zero", {})
+        assert set(kept) == {False, True}  # object_polygon's, both kinds
+        assert kept[True][2] is not None  # and the half-planes inside_object asks for
     from planshift.learning.reach import parse_key
 
     taus = {parse_key(k)[0] for k in m.reach.cells}
@@ -448,16 +450,66 @@ def test_the_object_polygon_is_the_one_at_q_zero_moved_with_the_object(paper_mod
     from planshift.learning.model import Model
 
     m = Model.from_bytes(paper_model.to_bytes())
-    rng = np.random.default_rng(5)
+    for h, b, y in _pushed_states(m, seed=5):
+        for c in (True, False):
+            moved, direct = approach.object_polygon(m, b, y, certain=c), approach._object_polygon(m, b, y, certain=c)
+            assert np.max(np.abs(moved - direct)) < 1e-12, (h, y, c)
+
+
+def _pushed_states(m, seed: int, n: int = 10):
+    """(group, its boundary with the hand, y) for ``n`` positions of each object the hand pushes, over
+    its contacts' range and 0.2 beyond (the other coordinates 0)."""
+    rng = np.random.default_rng(seed)
     for h in m.pushed_by(0):
         b = m.boundary_between(0, h)
         lo, hi = np.min(b.contact_x[:, 2:], axis=0), np.max(b.contact_x[:, 2:], axis=0)
-        for _ in range(10):
+        for _ in range(n):
             y = np.zeros(4)
             y[b.pushed_cols] = rng.uniform(lo - 0.2, hi + 0.2)
-            for c in (True, False):
-                moved, direct = approach.object_polygon(m, b, y, certain=c), approach._object_polygon(m, b, y, certain=c)
-                assert np.max(np.abs(moved - direct)) < 1e-12, (h, y, c)
+            yield h, b, y
+
+
+def test_the_object_half_planes_are_the_sides_of_the_polygon_where_the_object_is(paper_model):
+    """object_halfplanes moves the sides kept at q = 0 with the object: the normals and offsets of the
+    polygon computed at each q, to rounding; and inside_object answers what the polygon computed
+    there answers, at points on both sides of every side."""
+    import planshift.planning.approach as approach
+    from planshift.learning.model import Model
+    from planshift.learning.reach_chain import inside_object
+
+    m = Model.from_bytes(paper_model.to_bytes())
+
+    def reference(y, p, margin=0.01):  # inside_object as it was: the sides of the polygon computed at y
+        for h in m.pushed_by(0):
+            b = m.boundary_between(0, h)
+            if b is None or m.map_between(0, h) is None or b.contact_x is None or len(b.contact_x) < 4:
+                continue
+            n, c = approach._halfplanes(approach._object_polygon(m, b, y, certain=True))
+            worst = float(np.max(n @ p - c))
+            if abs(worst + margin) < 1e-9:
+                return "tie"
+            if worst < -margin:
+                return h
+        return None
+
+    checked = inside = 0
+    for h, b, y in _pushed_states(m, seed=7):
+        n, c = approach.object_halfplanes(m, b, y, certain=True)
+        poly = approach._object_polygon(m, b, y, certain=True)
+        n_direct, c_direct = approach._halfplanes(poly)
+        assert np.max(np.abs(n - n_direct)) < 1e-12 and np.max(np.abs(c - c_direct)) < 1e-12, (h, y)
+        centre = poly.mean(axis=0)
+        for k in range(len(poly)):
+            mid = 0.5 * (poly[k] + poly[(k + 1) % len(poly)])
+            towards = (centre - mid) / np.linalg.norm(centre - mid)
+            for depth in (-0.01, 0.005, 0.02):  # outside; inside by less than the margin; by more
+                p = mid + depth * towards
+                want = reference(y, p)
+                if want != "tie":
+                    checked += 1
+                    inside += want is not None
+                    assert inside_object(m, y, p) == want, (h, y, k, depth)
+    assert checked > 50 and inside > 10  # both answers were asked for
 
 
 def test_the_object_polygon_follows_a_refit_of_the_contacts(paper_model):
@@ -482,3 +534,48 @@ def test_the_object_polygon_follows_a_refit_of_the_contacts(paper_model):
     after = approach.object_polygon(m, b, y, certain=True)
     assert np.max(np.abs(after - before)) > 0.01
     assert np.max(np.abs(after - approach._object_polygon(m, b, y, certain=True))) < 1e-12
+
+
+def test_the_cells_of_a_transition_sequence_follow_new_and_grown_cells():
+    """ReachDatabase.cells_of keeps its answer per τ: a point stored in a cell of τ, a new cell of τ or
+    of another τ, each give the cells a scan of every key gives, in its order."""
+    from planshift.learning.reach import ReachDatabase, parse_key
+
+    db = ReachDatabase(radius={1: 0.05, 2: 0.05})
+
+    def scan(tau):
+        prefix = "-".join(map(str, tau)) + "|"
+        return [(parse_key(k)[1], pts) for k, pts in db.cells.items() if k.startswith(prefix)]
+
+    def same(tau):
+        got, want = db.cells_of(tau), scan(tau)
+        return len(got) == len(want) and all(g == w and a is b for (g, a), (w, b) in zip(got, want))
+
+    tau, other = (0, 1), (0, 2)
+    db.add(tau, (("c0:1", "3"),), 1, np.array([0.3]))
+    assert same(tau)
+    db.add(tau, (("c0:1", "3"),), 1, np.array([0.5]))  # the same cell, grown: a new array
+    assert same(tau) and len(db.cells_of(tau)[0][1]) == 2
+    db.add(other, (("c0:2", "1"),), 2, np.array([1.0]))  # another τ's cell: τ's answer is unchanged
+    assert same(tau) and same(other)
+    db.add(tau, (("c0:2", "4"),), 1, np.array([0.4]))  # a new cell of τ
+    assert same(tau) and len(db.cells_of(tau)) == 2
+    db.cells_of(tau).clear()  # the caller's list: the kept answer is not handed out
+    assert same(tau)
+
+
+def test_the_plans_structure_queries_answer_what_the_full_lists_say(paper_model):
+    """Model.mode_groups(m) is mode_groups_[m] for every mode, and the planner's rail of a column is the
+    rail observation_labels names there, in scenes with their observations permuted."""
+    from planshift.planning.chain_limits import _rail_of
+    from planshift.world.scene import load_scene
+
+    d = paper_model.discovery
+    assert [paper_model.mode_groups(m) for m in range(len(d.mode_groups_))] == d.mode_groups_
+    for permute in (None, 3, 13):
+        scene = load_scene("paper") if permute is None else load_scene("paper").with_overrides(permute=permute)
+        for col, label in enumerate(scene.observation_labels()):
+            name, _, var = label.partition(".")
+            obj = next((o for o in scene.objects if o.name == name and var == "q"), None)
+            want = None if obj is None else (obj.name, float(obj.rail.limits[0]), float(obj.rail.limits[1]))
+            assert _rail_of(scene, col) == want, (permute, col)

@@ -105,7 +105,7 @@ class Model:
         return self.discovery.tip_mode(group)
 
     def mode_groups(self, mode: int) -> list[int]:
-        return list(self.discovery.mode_groups_[mode])
+        return self.discovery.mode_groups_of(mode)
 
     def mode_size(self, mode: int) -> int:
         return len(self.discovery.modes_[mode])
@@ -201,8 +201,9 @@ class Model:
         They are the hand's reach (a sample of the observed joint range through the learned
         kinematics and its KD-tree, :func:`planshift.learning.reach_chain.hand_reach`) and, for
         every object the hand pushes, the hand positions seen moving freely beside it
-        (:func:`planshift.planning.approach.free_hand_base`) and the object's polygon at q = 0,
-        which :func:`planshift.planning.approach.object_polygon` moves to where the object is; and each
+        (:func:`planshift.planning.approach.free_hand_base`) and the object's polygon at q = 0 with
+        its sides, which :func:`planshift.planning.approach.object_polygon` and
+        :func:`~planshift.planning.approach.object_halfplanes` move to where the object is; and each
         transition sequence's reach cells concatenated (:func:`planshift.planning.planner._concatenated`;
         the hand's cell alone was ~0.13 ms of a loaded model's first hand plan).  :meth:`from_bytes` (and so
         :meth:`load`) calls it; a model straight from ``learn`` builds them on first use.
@@ -213,7 +214,7 @@ class Model:
         """
         from planshift.learning.reach_chain import hand_reach
         from planshift.learning.reach import parse_key
-        from planshift.planning.approach import free_hand_base, object_polygon
+        from planshift.planning.approach import free_hand_base, object_halfplanes, object_polygon
         from planshift.planning.planner import _CELLS_CAT_MAX, _concatenated
 
         if self.kin is not None and getattr(self.kin, "theta_min_", None) is not None:
@@ -232,6 +233,7 @@ class Model:
                 if y is not None and b.contact_x is not None and len(b.contact_x):
                     for certain in (False, True):  # the polygons at q = 0 (object_polygon's cache)
                         object_polygon(self, b, y, certain=certain)
+                    object_halfplanes(self, b, y, certain=True)  # and the sides inside_object asks for
         return self
 
     def save(self, path) -> None:

@@ -85,6 +85,7 @@ class ReachDatabase:
     stops: dict[str, float] = field(default_factory=dict)  # "group:+1" / "group:-1" -> value
     _buffers: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False, compare=False)
     _last_key: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _of_tau: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def add_stops(self, stops) -> None:
         """Record (group, direction, value) stops; several for one group and direction give their median."""
@@ -154,12 +155,24 @@ class ReachDatabase:
         k = key(tau, g)
         return k in self.cells and self.distance(tau, g, y) <= self.radius[self.cell_group[k]]
 
-    def cells_of(self, tau: Tau) -> Iterable[tuple[G, np.ndarray]]:
-        """Every (g, D_τ(g)) stored for τ."""
+    def cells_of(self, tau: Tau) -> list[tuple[G, np.ndarray]]:
+        """Every (g, D_τ(g)) stored for τ, in the order of :attr:`cells`.
+
+        Kept per τ with the arrays it found: a plan asks once for its τ's cells, and scanning every
+        key for the prefix was ~40 µs of a plan (issue 13).  The list is the answer while the database
+        holds as many cells and each of them is still the same array: cells are only ever added or
+        grown, and a stored point makes its cell a new array (:meth:`add`), so a new or grown cell
+        anywhere makes it look again.
+        """
+        cells = self.cells
+        hit = self._of_tau.get(tau)
+        if hit is not None and hit[0] == len(cells) and all(cells.get(k) is pts for k, pts in hit[2]):
+            return list(hit[1])
         prefix = "-".join(map(str, tau)) + "|"
-        for k, pts in self.cells.items():
-            if k.startswith(prefix):
-                yield parse_key(k)[1], pts
+        found = [(k, pts) for k, pts in cells.items() if k.startswith(prefix)]
+        out = [(parse_key(k)[1], pts) for k, pts in found]
+        self._of_tau[tau] = (len(cells), out, found)
+        return list(out)
 
     def sizes(self) -> dict[str, int]:
         """Number of cells and stored points per transition sequence (for the learn summary)."""

@@ -337,16 +337,14 @@ def inside_object(model, y: np.ndarray, point, margin: float = 0.01) -> int | No
     observed contacts — hand centres touching the object, so the object grown by the hand
     — so a hand centre more than ``margin`` inside it would overlap the object.
     """
-    from planshift.planning.approach import object_polygon
+    from planshift.planning.approach import object_halfplanes
 
     p = np.asarray(point, float).reshape(-1)
     for h in model.pushed_by(0):
         b = model.boundary_between(0, h)
         if b is None or model.map_between(0, h) is None or b.contact_x is None or len(b.contact_x) < 4:
             continue
-        poly = object_polygon(model, b, y, certain=True)
-        e = np.roll(poly, -1, axis=0) - poly
-        n = np.stack([e[:, 1], -e[:, 0]], axis=1) / (np.linalg.norm(e, axis=1, keepdims=True) + 1e-15)
-        if float(np.max(n @ p - np.einsum("kd,kd->k", n, poly))) < -margin:  # CCW: n·x <= n·v inside
+        n, c = object_halfplanes(model, b, y, certain=True)  # CCW: n·x <= c inside
+        if float(np.max(n @ p - c)) < -margin:
             return h
     return None

@@ -351,6 +351,11 @@ class ModeDiscovery:
         self._ready_struct()
         return self._labels.mode_groups()
 
+    def mode_groups_of(self, mode: int) -> list[int]:
+        """``mode_groups_[mode]`` without building every mode's list (a plan asks for each mode of its τ)."""
+        self._ready_struct()
+        return self._labels.groups_of_key(self._labels.mode_keys[mode])
+
     @property
     def modes_(self) -> list[list[int]]:
         self._ready_struct()

@@ -43,19 +43,47 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
     once per boundary, mapping and data, not at every call: the planner asks for it a few times a
     plan, and it was ~30 % of a hand plan's CPU (two sorts over every contact and free position).
     """
+    hit = _at_zero(model, b, len(y), certain)
+    if hit is None:
+        return _object_polygon(model, b, y, certain=certain)
+    q = np.asarray(y, float)[b.pushed_cols]
+    return hit[1] + hit[0][1] @ q
+
+
+def _at_zero(model, b, n_y: int, certain: bool) -> tuple | None:
+    """object_polygon's kept entry: (the arrays it was made from, the polygon at q = 0, its
+    half-planes or None until asked for), or None where the mapping has no ``follow_`` to move it by."""
     gmap = model.map_between(b.pusher, b.pushed)
     follow = getattr(gmap, "follow_", None)
     if follow is None or b.contact_x is None:
-        return _object_polygon(model, b, y, certain=certain)
+        return None
     # the entry remembers the very arrays it was made from: refits make new ones, never edit them
     base = free_hand_base(model, b)
     made = (gmap, follow, b.contact_x, b.contact_dv, base)
     cache = b.__dict__.setdefault("_polygon_at_zero", {})
     hit = cache.get(certain)
     if hit is None or any(u is not v for u, v in zip(hit[0], made)):
-        hit = cache[certain] = (made, _object_polygon(model, b, np.zeros(len(y)), certain=certain))
-    q = np.asarray(y, float)[b.pushed_cols]
-    return hit[1] + follow @ q
+        hit = cache[certain] = [made, _object_polygon(model, b, np.zeros(n_y), certain=certain), None]
+    return hit
+
+
+def object_halfplanes(model, b, y: np.ndarray, *, certain: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(normals (4, 2), offsets (4,)) of :func:`object_polygon` at ``y``: n·x <= c inside.
+
+    The polygon at q is the one at q = 0 moved by t = follow_ @ q, so its sides keep their normals
+    and each offset moves by n·t: the half-planes at q = 0 are kept with that polygon, and a call is
+    two small products.  Recomputing the sides of the moved polygon (:func:`_halfplanes`) was about
+    a third of a hand plan's CPU, which asks whether its target lies inside an object
+    (:func:`planshift.learning.reach_chain.inside_object`, issue 13).  The same half-planes to rounding.
+    """
+    hit = _at_zero(model, b, len(y), certain)
+    t = None if hit is None else hit[0][1] @ np.asarray(y, float)[b.pushed_cols]
+    if t is None or t.shape != hit[1].shape[1:]:  # no follow_, or a pusher that is not the planar hand
+        return _halfplanes(object_polygon(model, b, y, certain=certain))
+    if hit[2] is None:
+        hit[2] = _halfplanes(hit[1])
+    n, c0 = hit[2]
+    return n, c0 + n @ t
 
 
 def _object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndarray:

@@ -30,12 +30,14 @@ def _rail_of(scene, col: int):
     The scene states its rails' limits (they are input, like the arm's lengths); the learner never
     uses them, but a target beyond one is impossible whatever was learned, and the reason says so.
     """
-    label = scene.observation_labels()[col]
-    name, _, var = label.partition(".")
-    for obj in scene.objects:
-        if obj.name == name and var == "q":
-            return obj.name, float(obj.rail.limits[0]), float(obj.rail.limits[1])
-    return None
+    # observation_labels()'s order, without building its list (every plan asks for each target column):
+    # the unpermuted vector is the hand's x and y, then each object's q in the scene's order
+    p = scene.observation.permutation
+    k = p[col] if p else col
+    if k < 2:
+        return None
+    obj = scene.objects[k - 2]
+    return obj.name, float(obj.rail.limits[0]), float(obj.rail.limits[1])
 
 
 def _pusher_ends(model, y, chain, goal):

@@ -169,11 +169,10 @@ def plan(model, *, observation, joints, target) -> Plan:
         raise UnreachableTargetError(f"{_names(idx)} {'is' if len(idx) == 1 else 'are'} only part of group {group} "
                                      f"({_names(model.groups[group])}); give a value for each of its variables")
     goal = np.array([tgt[i] for i in model.groups[group]])
-    what = _target_text(model.groups[group], goal)
     for c, v in zip(model.groups[group], goal):  # the scene's rails are input, like the arm's lengths
         rail = _rail_of(model.scene, c)
         if rail is not None and not rail[1] <= v <= rail[2]:
-            raise UnreachableTargetError(f"target {what} is beyond the end of {rail[0]}'s rail, which runs from "
+            raise UnreachableTargetError(f"target {_target_text(model.groups[group], goal)} is beyond the end of {rail[0]}'s rail, which runs from "
                                          f"{rail[1]:g} to {rail[2]:g}: nothing can move it there")
     _check_stop(model, group, y[model.groups[group]], goal)
     # the discovery's chain, or one through a direct push (planshift.learning.links), shortest first
