@@ -50,7 +50,7 @@ def object_polygon(model, b, y: np.ndarray, *, certain: bool = False) -> np.ndar
     return hit[1] + hit[0][1] @ q
 
 
-def _at_zero(model, b, n_y: int, certain: bool) -> tuple | None:
+def _at_zero(model, b, n_y: int, certain: bool) -> list | None:
     """object_polygon's kept entry: (the arrays it was made from, the polygon at q = 0, its
     half-planes or None until asked for), or None where the mapping has no ``follow_`` to move it by."""
     gmap = model.map_between(b.pusher, b.pushed)

@@ -172,8 +172,9 @@ def plan(model, *, observation, joints, target) -> Plan:
     for c, v in zip(model.groups[group], goal):  # the scene's rails are input, like the arm's lengths
         rail = _rail_of(model.scene, c)
         if rail is not None and not rail[1] <= v <= rail[2]:
-            raise UnreachableTargetError(f"target {_target_text(model.groups[group], goal)} is beyond the end of {rail[0]}'s rail, which runs from "
-                                         f"{rail[1]:g} to {rail[2]:g}: nothing can move it there")
+            raise UnreachableTargetError(f"target {_target_text(model.groups[group], goal)} is beyond the end of "
+                                         f"{rail[0]}'s rail, which runs from {rail[1]:g} to {rail[2]:g}: "
+                                         "nothing can move it there")
     _check_stop(model, group, y[model.groups[group]], goal)
     # the discovery's chain, or one through a direct push (planshift.learning.links), shortest first
     errors = []
