@@ -200,7 +200,7 @@ def _plan_chain(model, y, tgt, group, goal, chain, t0) -> Plan:
     # step 3: g† — bins of the current positions, boundary parameters whose R holds the target
     want_bins = tuple(bin_label(y[model.groups[h]], model.settings.bin_width) for h in chain[1:])
     best = None
-    cells = list(model.reach.cells_of(tau))
+    cells = model.reach.cells_of(tau)  # a list of its own
     near = _nearest_in_cells([pts for _, pts in cells], goal)
     for (g, _), dist in zip(cells, near):
         if dist > model.reach.radius[group]:
